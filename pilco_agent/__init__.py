@@ -1,0 +1,7 @@
+"""pilco-agent: data-efficient, uncertainty-aware model-based reinforcement learning.
+
+Importing the package registers the Gymnasium environments (``pilco/PendulumODE-v0``).
+"""
+__version__ = "0.1.0"
+
+from pilco_agent import envs as _envs  # noqa: F401  (registers the environments)

@@ -1,0 +1,80 @@
+"""Input checks shared by every public boundary.
+
+Each helper raises ``ValueError`` (or ``TypeError`` for a wrong kind of object) with a message
+that names the argument and what was expected, so a user sees the problem, not a traceback from
+deep inside a Cholesky factorisation.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def as_float_array(value, name: str, ndim: int | None = None, shape: tuple | None = None,
+                   allow_nonfinite: bool = False) -> np.ndarray:
+    """Convert ``value`` to a float64 array and check its rank, shape and finiteness.
+
+    ``shape`` may contain ``None`` for a free dimension.
+    """
+    if isinstance(value, (str, bytes)) or value is None:
+        raise TypeError(f"{name} must be an array of numbers, got {type(value).__name__}")
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be an array of numbers: {exc}") from None
+    if ndim is not None and arr.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
+    if shape is not None:
+        if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+            want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+            raise ValueError(f"{name} must have shape {want}, got {list(arr.shape)}")
+    if not allow_nonfinite and not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def check_mean_cov(m, S, dim: int | None = None, name: str = "input", psd_tol: float = 1e-8):
+    """Validate a Gaussian ``N(m, S)``: ``m [D]``, ``S [D, D]`` symmetric PSD, finite.
+
+    Returns float64 copies. Autograd boxes are passed through unchanged (only checked by shape),
+    so the check can sit inside differentiated code.
+    """
+    if _is_boxed(m) or _is_boxed(S):
+        ms, Ss = np.shape(m), np.shape(S)
+        if len(ms) != 1 or Ss != (ms[0], ms[0]) or (dim is not None and ms[0] != dim):
+            raise ValueError(f"{name} mean/covariance must have shapes [D], [D, D] with D={dim}, "
+                             f"got {list(ms)} and {list(Ss)}")
+        return m, S
+    m = as_float_array(m, f"{name} mean", ndim=1)
+    D = m.shape[0] if dim is None else dim
+    m = as_float_array(m, f"{name} mean", shape=(D,))
+    S = as_float_array(S, f"{name} covariance", shape=(D, D))
+    scale = max(1.0, float(np.max(np.abs(S)))) if S.size else 1.0
+    if not np.allclose(S, S.T, atol=1e-8 * scale, rtol=1e-6):
+        raise ValueError(f"{name} covariance is not symmetric")
+    if D:
+        lam_min = float(np.linalg.eigvalsh(0.5 * (S + S.T)).min())
+        if lam_min < -psd_tol * scale:
+            raise ValueError(f"{name} covariance is not positive semi-definite "
+                             f"(smallest eigenvalue {lam_min:.3g})")
+    return m, S
+
+
+def check_training_data(X, Y, input_dim: int | None = None, output_dim: int | None = None):
+    """Validate training data ``X [N, D_in]``, ``Y [N, E]`` (finite, matching rows)."""
+    X = as_float_array(X, "X", ndim=2)
+    Y = as_float_array(Y, "Y", ndim=2)
+    if X.shape[0] != Y.shape[0]:
+        raise ValueError(f"X and Y must have the same number of rows, got {X.shape[0]} and "
+                         f"{Y.shape[0]}")
+    if X.shape[0] == 0:
+        raise ValueError("X and Y must contain at least one data point")
+    if input_dim is not None and X.shape[1] != input_dim:
+        raise ValueError(f"X must have {input_dim} columns, got {X.shape[1]}")
+    if output_dim is not None and Y.shape[1] != output_dim:
+        raise ValueError(f"Y must have {output_dim} columns, got {Y.shape[1]}")
+    return X, Y
+
+
+def _is_boxed(x) -> bool:
+    """True for autograd's traced values (ArrayBox), which must not be converted."""
+    return type(x).__module__.startswith("autograd")
