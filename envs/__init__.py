@@ -1,0 +1,1 @@
+"""Gymnasium environments of pilco-agent, installed as ``pilco_agent.envs``."""
