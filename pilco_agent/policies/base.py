@@ -1,0 +1,102 @@
+"""The policy interface: ``u = u_max * sin(pi~(x; psi))``.
+
+Every policy holds its parameters ``psi`` as a flat vector for the optimiser
+(``get_params``/``set_params``) and offers
+
+* ``act(x [P] or [N, P]) -> u [U] or [N, U]`` for points, always inside ``[-u_max, u_max]``;
+* ``moments(m [P], S [P, P], params=None) -> (mu_u [U], S_u [U, U], C_xu [P, U])`` for a Gaussian
+  input, ``C_xu = Cov[x, u]``; with ``params`` given (possibly an autograd box) the moments are
+  those of the policy with these parameters, which is how the rollout is differentiated.
+
+``P`` is the policy's input dimension (for the pendulum: ``[angular velocity, sin, cos]``).
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import autograd.numpy as anp
+import numpy as np
+
+from pilco_agent._validation import as_float_array
+from pilco_agent.moments import sin_gain, squash_sin
+
+
+class Policy(ABC):
+    """Base class: parameter vector handling, squashing and point/batch dispatch."""
+
+    name = "policy"
+
+    def __init__(self, input_dim: int, action_dim: int, u_max):
+        if int(input_dim) < 1 or int(action_dim) < 1:
+            raise ValueError(f"input_dim and action_dim must be >= 1, got {input_dim}, {action_dim}")
+        self.input_dim = int(input_dim)
+        self.action_dim = int(action_dim)
+        u_max = as_float_array(u_max, "u_max") * np.ones(self.action_dim)
+        if u_max.shape != (self.action_dim,) or np.any(u_max <= 0):
+            raise ValueError(f"u_max must be positive with {self.action_dim} entries, got {u_max}")
+        self.u_max = u_max
+        self._params = np.zeros(self.n_params)
+
+    # -- parameters -------------------------------------------------------------------------
+    @property
+    @abstractmethod
+    def n_params(self) -> int:
+        """Length of the flat parameter vector."""
+
+    def get_params(self) -> np.ndarray:
+        return self._params.copy()
+
+    def set_params(self, params) -> None:
+        params = as_float_array(params, "params", shape=(self.n_params,))
+        self._params = params.copy()
+
+    @abstractmethod
+    def initialize(self, rng: np.random.Generator, m=None, S=None) -> None:
+        """Draw fresh parameters (``m``, ``S``: the input distribution, used by RBF centres)."""
+
+    # -- the unsquashed map -----------------------------------------------------------------
+    @abstractmethod
+    def _preliminary(self, X, params):
+        """``pi~(X)`` for points ``X [N, P]`` -> ``[N, U]``."""
+
+    @abstractmethod
+    def _preliminary_moments(self, m, S, params):
+        """Moments of ``pi~(x)``: ``(mu [U], S [U, U], Cov[x, pi~] [P, U])``."""
+
+    # -- public -----------------------------------------------------------------------------
+    def act(self, x, params=None):
+        """Squashed action for one input ``[P]`` or a batch ``[N, P]``."""
+        params = self._params if params is None else params
+        x = as_float_array(x, "x")
+        single = x.ndim == 1
+        X = x[None, :] if single else x
+        if X.ndim != 2 or X.shape[1] != self.input_dim:
+            raise ValueError(f"policy input must have shape [{self.input_dim}] or "
+                             f"[N, {self.input_dim}], got {list(x.shape)}")
+        u = self.u_max * np.sin(self._preliminary(X, params))
+        return u[0] if single else u
+
+    def moments(self, m, S, params=None):
+        """Moments of the squashed action for ``x ~ N(m [P], S [P, P])``."""
+        params = self._params if params is None else params
+        mu_a, S_a, C_xa = self._preliminary_moments(m, S, params)
+        M, V, _ = squash_sin(mu_a, S_a, self.u_max)
+        C_xu = C_xa * sin_gain(mu_a, S_a, self.u_max)[None, :]
+        return M, V, C_xu
+
+    def get_config(self) -> dict:
+        return {"input_dim": self.input_dim, "action_dim": self.action_dim,
+                "u_max": self.u_max.tolist()}
+
+    def get_arrays(self) -> dict:
+        return {"params": self.get_params()}
+
+    @classmethod
+    def from_saved(cls, config: dict, arrays: dict) -> "Policy":
+        policy = cls(**config)
+        policy.set_params(arrays["params"])
+        return policy
+
+
+def _sym(S):
+    return 0.5 * (S + anp.transpose(S))

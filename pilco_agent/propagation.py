@@ -1,0 +1,243 @@
+"""Propagation of Gaussian state distributions through policy and model (thesis eqs. 3.4-3.5).
+
+One step from ``x_t ~ N(m, S)`` (``x [D]`` the raw state):
+
+1. features ``z = [x, sin(x_A), cos(x_A)]`` with exact moments (``angle_features``);
+2. policy on ``z[policy_inputs]``: ``u ~ N(mu_u, S_u)``, ``Cov[z_p, u]``; the joint ``[z, u]``
+   gets ``Cov[z, u] = Cov[z, z_p] S_p^-1 Cov[z_p, u]``;
+3. model on ``[z, u][model_inputs]``: ``Delta ~ N(M, S_D)``, ``C = Cov[input, Delta]``;
+4. ``m' = m + M`` and ``S' = S + S_D + Cov[x, Delta] + Cov[x, Delta]^T`` with
+   ``Cov[x, Delta] = Cov[x, input] S_input^-1 C``.
+
+The functions are pure and written with ``autograd.numpy``: ``expected_return`` is
+differentiated with respect to the policy's flat parameter vector by autograd.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import autograd
+import autograd.numpy as anp
+import numpy as np
+import scipy.optimize
+
+from pilco_agent._validation import check_mean_cov
+from pilco_agent.costs.base import objective
+from pilco_agent.moments import angle_features, angle_features_point
+
+logger = logging.getLogger("pilco_agent")
+
+_SOLVE_JITTER = 1e-10
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """How the raw state maps to policy and model inputs.
+
+    ``features = [x (D), sin(x_A) (K), cos(x_A) (K)]``; ``policy_inputs`` index the features,
+    ``model_inputs`` index ``[features, u]`` (the control's entries follow the features).
+    :meth:`default` drops the raw angles in favour of their sin/cos (the pendulum's GP sees
+    ``[angular velocity, sin, cos, u]``).
+    """
+
+    state_dim: int
+    action_dim: int
+    angle_dims: tuple = ()
+    policy_inputs: tuple = ()
+    model_inputs: tuple = ()
+
+    @classmethod
+    def default(cls, state_dim: int, action_dim: int, angle_dims=()) -> "StateLayout":
+        A = tuple(int(a) for a in angle_dims)
+        K = len(A)
+        keep = tuple(i for i in range(state_dim) if i not in A)
+        trig = tuple(range(state_dim, state_dim + 2 * K))
+        pol = keep + trig
+        ctrl = tuple(range(state_dim + 2 * K, state_dim + 2 * K + action_dim))
+        return cls(state_dim, action_dim, A, pol, pol + ctrl)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.state_dim + 2 * len(self.angle_dims)
+
+    def policy_point(self, x):
+        """Policy inputs at states ``x [..., D]`` -> ``[..., P]``."""
+        return angle_features_point(np.asarray(x, float), self.angle_dims)[..., list(self.policy_inputs)]
+
+    def model_point(self, x, u):
+        """Model inputs at states ``x [N, D]`` and controls ``u [N, U]`` -> ``[N, D_model]``."""
+        z = angle_features_point(np.asarray(x, float), self.angle_dims)
+        return np.concatenate([z, np.asarray(u, float)], axis=-1)[..., list(self.model_inputs)]
+
+    def to_dict(self) -> dict:
+        return {"state_dim": self.state_dim, "action_dim": self.action_dim,
+                "angle_dims": list(self.angle_dims), "policy_inputs": list(self.policy_inputs),
+                "model_inputs": list(self.model_inputs)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "StateLayout":
+        return cls(int(d["state_dim"]), int(d["action_dim"]), tuple(d["angle_dims"]),
+                   tuple(d["policy_inputs"]), tuple(d["model_inputs"]))
+
+
+def _solve_psd(A, B):
+    """``A^-1 B`` for a (near-)singular PSD ``A``, with a tiny relative jitter."""
+    n = anp.shape(A)[0]
+    scale = anp.trace(A) / n + 1e-300
+    return anp.linalg.solve(A + _SOLVE_JITTER * scale * anp.eye(n), B)
+
+
+def _sym(S):
+    return 0.5 * (S + anp.transpose(S))
+
+
+def propagate(m, S, model, policy, layout: StateLayout, params=None):
+    """One step ``N(m, S) -> N(m', S')``; also returns the control moments ``(mu_u, S_u)``."""
+    D = layout.state_dim
+    pi, mi = list(layout.policy_inputs), list(layout.model_inputs)
+    mz, Sz, _ = angle_features(m, S, layout.angle_dims)
+    mp, Sp = mz[pi], Sz[pi][:, pi]
+    mu_u, S_u, C_pu = policy.moments(mp, Sp, params)
+    C_zu = anp.dot(Sz[:, pi], _solve_psd(Sp, C_pu))                       # [F, U]
+    mj = anp.concatenate([mz, mu_u])
+    Sj = anp.concatenate([anp.concatenate([Sz, C_zu], axis=1),
+                          anp.concatenate([anp.transpose(C_zu), _sym(S_u)], axis=1)], axis=0)
+    mm, Sm = mj[mi], Sj[mi][:, mi]
+    M, S_D, C_mD = model.predict_moments(mm, Sm)
+    C_xD = anp.dot(Sj[:D][:, mi], _solve_psd(Sm, C_mD))                   # Cov[x, Delta] [D, D]
+    m_next = m + M
+    S_next = _sym(S + S_D + C_xD + anp.transpose(C_xD))
+    return m_next, S_next, mu_u, S_u
+
+
+@dataclass
+class Trajectory:
+    """Predicted state distributions ``means [T+1, D]``, ``covs [T+1, D, D]`` (index 0 is the
+    start) and per-step cost moments ``cost_mean [T]``, ``cost_var [T]`` of states 1..T."""
+
+    means: np.ndarray
+    covs: np.ndarray
+    cost_mean: np.ndarray
+    cost_var: np.ndarray
+    action_means: np.ndarray = field(default=None)
+    action_vars: np.ndarray = field(default=None)
+
+
+def _rollout_lists(model, policy, cost, m0, S0, horizon, layout, params):
+    m, S = m0, S0
+    ms, Ss, cm, cv, um, uv = [m0], [S0], [], [], [], []
+    for _ in range(int(horizon)):
+        m, S, mu_u, S_u = propagate(m, S, model, policy, layout, params)
+        c, v = cost.moments(m, S)
+        ms.append(m), Ss.append(S), cm.append(c), cv.append(v), um.append(mu_u), uv.append(S_u)
+    return ms, Ss, cm, cv, um, uv
+
+
+def rollout(model, policy, cost, m0, S0, horizon: int, layout: StateLayout,
+            params=None) -> Trajectory:
+    """Predict ``horizon`` steps from ``x_0 ~ N(m0, S0)`` (numpy values, not differentiated)."""
+    m0, S0 = check_mean_cov(m0, S0, layout.state_dim, "initial state")
+    ms, Ss, cm, cv, um, uv = _rollout_lists(model, policy, cost, m0, S0, horizon, layout, params)
+    return Trajectory(np.array(ms), np.array(Ss), np.array(cm, dtype=float),
+                      np.array(cv, dtype=float), np.array(um), np.array(uv))
+
+
+def expected_return(params, model, policy, cost, m0, S0, horizon: int, layout: StateLayout,
+                    exploration: float = 0.0, discount: float = 1.0):
+    """``J(psi) = sum_t gamma^(t-1) (E[c_t] + b sqrt(Var[c_t]))`` over ``t = 1..horizon``.
+
+    Differentiable by autograd with respect to ``params`` (the policy's flat vector).
+    ``m0``/``S0`` may be a single start or a list of starts (thesis eq. 3.16), averaged.
+    """
+    starts = m0 if isinstance(m0, (list, tuple)) else [m0]
+    covs = S0 if isinstance(S0, (list, tuple)) else [S0]
+    total = 0.0
+    for m_start, S_start in zip(starts, covs):
+        m, S = m_start, S_start
+        for t in range(int(horizon)):
+            m, S, _, _ = propagate(m, S, model, policy, layout, params)
+            c, v = cost.moments(m, S)
+            total = total + (discount ** t) * objective(c, v, exploration)
+    return total / len(starts)
+
+
+@dataclass
+class PolicyOptimizationResult:
+    """Outcome of :func:`optimize_policy` (values, never references to mutable state)."""
+
+    params: np.ndarray
+    value: float
+    initial_value: float
+    n_iterations: int
+    n_evaluations: int
+    success: bool
+    message: str
+    restart_values: list
+    n_nan_backoffs: int
+    seconds: float
+
+
+def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayout, *,
+                    max_iter: int = 50, n_restarts: int = 0, exploration: float = 0.0,
+                    discount: float = 1.0, rng: np.random.Generator | None = None,
+                    init_kwargs: dict | None = None) -> PolicyOptimizationResult:
+    """Minimise :func:`expected_return` with scipy's L-BFGS-B on autograd gradients.
+
+    Starts from the policy's current parameters; each of ``n_restarts`` further runs starts
+    from ``policy.initialize(rng, **init_kwargs)``. The best parameters seen over all runs are
+    kept (and set on the policy). A NaN or inf objective is answered with a large value and a
+    zero gradient, so the line search backs off instead of crashing; such events are counted.
+    """
+    t0 = time.perf_counter()
+    rng = np.random.default_rng() if rng is None else rng
+    value_and_grad = autograd.value_and_grad(expected_return)
+    state = {"best_x": policy.get_params(), "best_f": np.inf, "nfev": 0, "nan": 0}
+
+    def fun(x):
+        state["nfev"] += 1
+        try:
+            f, g = value_and_grad(x, model, policy, cost, m0, S0, horizon, layout,
+                                  exploration, discount)
+            f, g = float(f), np.asarray(g, dtype=float)
+        except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
+            logger.debug("objective failed at a trial point (%s); backing off", exc)
+            f, g = np.nan, None
+        if not np.isfinite(f) or g is None or not np.all(np.isfinite(g)):
+            state["nan"] += 1
+            ref = state["best_f"] if np.isfinite(state["best_f"]) else 1e6
+            return abs(ref) * 10 + 1e6, np.zeros_like(x)
+        if f < state["best_f"]:
+            state["best_f"], state["best_x"] = f, np.array(x, copy=True)
+        return f, g
+
+    starts = [policy.get_params()]
+    for _ in range(int(n_restarts)):
+        policy.initialize(rng, **(init_kwargs or {}))
+        starts.append(policy.get_params())
+    policy.set_params(starts[0])
+
+    initial_value, _ = fun(starts[0])
+    restart_values, n_iter, success, message = [], 0, False, ""
+    for x0 in starts:
+        before = state["best_f"]
+        res = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B",
+                                      options={"maxiter": int(max_iter)})
+        n_iter += int(res.nit)
+        restart_values.append(float(res.fun))
+        success = success or bool(res.success)
+        message = str(res.message)
+        if state["best_f"] < before:
+            logger.debug("policy search run improved the objective to %.4f", state["best_f"])
+    if not np.isfinite(state["best_f"]):
+        policy.set_params(starts[0])
+        return PolicyOptimizationResult(starts[0], float("nan"), float(initial_value), n_iter,
+                                        state["nfev"], False,
+                                        "the objective was never finite; policy unchanged",
+                                        restart_values, state["nan"], time.perf_counter() - t0)
+    policy.set_params(state["best_x"])
+    return PolicyOptimizationResult(state["best_x"].copy(), float(state["best_f"]),
+                                    float(initial_value), n_iter, state["nfev"], success,
+                                    message, restart_values, state["nan"],
+                                    time.perf_counter() - t0)

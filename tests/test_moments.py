@@ -1,0 +1,101 @@
+"""Angle features (PILCO's gTrig) and sin squashing against Monte Carlo and finite differences."""
+import autograd
+import autograd.numpy as anp
+import numpy as np
+import pytest
+
+from pilco_agent.moments import angle_features, angle_features_point, sin_gain, squash_sin
+from tests.mc import (assert_cov_close, assert_grad_close, assert_mean_close, central_fd,
+                      gaussian_samples, random_cov)
+
+N_MC = 200_000
+
+CASES = {
+    "narrow": (np.array([0.3, -1.2, 2.0]), 1e-3),
+    "moderate": (np.array([0.5, 2.5, -0.7]), 0.3),
+    "broad": (np.array([-1.0, 0.4, 3.0]), 2.0),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("angle_dims", [(1,), (0, 2)])
+def test_angle_features_match_monte_carlo(case, angle_dims):
+    rng = np.random.default_rng(0)
+    m, scale = CASES[case]
+    S = random_cov(rng, 3, scale)
+    mz, Sz, Cxz = angle_features(m, S, angle_dims)
+    x = gaussian_samples(rng, m, S, N_MC)
+    z = angle_features_point(x, angle_dims)
+    assert mz.shape == (3 + 2 * len(angle_dims),)
+    assert_mean_close(z, mz, what="feature mean")
+    assert_cov_close(z, z, Sz, what="feature covariance")
+    assert_cov_close(x, z, Cxz, what="Cov[x, z]")
+
+
+def test_angle_features_near_singular_and_zero_covariance():
+    rng = np.random.default_rng(1)
+    m = np.array([0.1, 1.0])
+    S = random_cov(rng, 2, 0.5, condition=1e8)
+    mz, Sz, Cxz = angle_features(m, S, [1])
+    x = gaussian_samples(rng, m, S, N_MC)
+    z = angle_features_point(x, [1])
+    assert_mean_close(z, mz)
+    assert_cov_close(z, z, Sz)
+    assert np.linalg.eigvalsh(Sz).min() > -1e-12
+    # S -> 0 recovers the point map
+    mz0, Sz0, _ = angle_features(m, np.zeros((2, 2)), [1])
+    np.testing.assert_allclose(mz0, angle_features_point(m, [1]), atol=1e-15)
+    np.testing.assert_allclose(Sz0, 0.0, atol=1e-15)
+
+
+def test_angle_features_without_angles_is_identity():
+    m, S = np.array([1.0, 2.0]), np.eye(2)
+    mz, Sz, C = angle_features(m, S, [])
+    assert mz is m and Sz is S and C is S
+
+
+@pytest.mark.parametrize("U", [1, 2])
+@pytest.mark.parametrize("scale", [1e-3, 0.5, 4.0])
+def test_squash_sin_matches_monte_carlo(U, scale):
+    rng = np.random.default_rng(2)
+    mu = rng.normal(size=U)
+    S = random_cov(rng, U, scale)
+    u_max = np.array([2.5, 1.0])[:U]
+    M, V, C = squash_sin(mu, S, u_max)
+    a = gaussian_samples(rng, mu, S, N_MC)
+    u = u_max * np.sin(a)
+    assert np.all(np.abs(u) <= u_max)
+    assert_mean_close(u, M)
+    assert_cov_close(u, u, V)
+    assert_cov_close(a, u, C)
+    assert np.all(np.abs(M) <= u_max)
+
+
+def test_sin_gain_gives_cov_with_a_correlated_variable():
+    """Cov[x, u] = Cov[x, a] * gain for x jointly Gaussian with a (Stein's lemma)."""
+    rng = np.random.default_rng(3)
+    S = random_cov(rng, 3, 0.8)          # joint of (x1, x2, a)
+    m = np.array([0.2, -0.5, 0.9])
+    s = gaussian_samples(rng, m, S, N_MC)
+    u = 2.0 * np.sin(s[:, 2:])
+    C = S[:2, 2:] * sin_gain(m[2:], S[2:, 2:], np.array([2.0]))[None, :]
+    assert_cov_close(s[:, :2], u, C)
+
+
+def test_gradients_against_finite_differences():
+    rng = np.random.default_rng(4)
+    m0 = np.array([0.4, 1.1, -0.3])
+    L = np.linalg.cholesky(random_cov(rng, 3, 0.4))
+    w = rng.normal(size=(5 + 25 + 15))
+
+    def scalar(theta):
+        m = theta[:3]
+        Lm = anp.reshape(theta[3:], (3, 3))
+        S = anp.dot(Lm, anp.transpose(Lm))
+        mz, Sz, C = angle_features(m, S, [1, 2])
+        Mu, Vu, Cu = squash_sin(mz[3:5], Sz[3:5, 3:5], np.array([2.5, 1.0]))
+        return (anp.dot(w[:5], anp.concatenate([mz[:3], Mu])) + anp.sum(w[5:30] * anp.ravel(Sz[:5, :5]))
+                + anp.sum(w[30:45] * anp.ravel(C[:, :5])) + anp.sum(Vu * Cu))
+
+    theta = np.concatenate([m0, L.ravel()])
+    assert_grad_close(autograd.grad(scalar)(theta), central_fd(scalar, theta))
