@@ -18,9 +18,9 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from pilco_agent.envs import pendulum_step
 
 import pilco_agent  # noqa: F401  (registers pilco/PendulumODE-v0)
-from pilco_agent.envs import pendulum_step
 
 
 def steps_per_second(env_id: str, n_steps: int, seed: int = 0) -> float:

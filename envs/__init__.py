@@ -10,7 +10,6 @@ Gymnasium's ``"module:Id"`` form works too:
 ``gymnasium.make("pilco_agent:pilco/PendulumODE-v0")``.
 """
 import gymnasium as _gym
-
 from pilco_agent.envs.pendulum import (
     PendulumODEEnv,
     PendulumParams,

@@ -30,13 +30,13 @@ from scipy.integrate import solve_ivp
 from pilco_agent._validation import as_float_array, check_mean_cov
 
 __all__ = [
-    "PendulumParams",
     "PendulumODEEnv",
-    "pendulum_dynamics",
-    "pendulum_step",
-    "pendulum_delta",
-    "pendulum_energy",
+    "PendulumParams",
     "pendulum_cost",
+    "pendulum_delta",
+    "pendulum_dynamics",
+    "pendulum_energy",
+    "pendulum_step",
     "tip_distance",
 ]
 
@@ -77,10 +77,10 @@ class PendulumParams:
     """
 
     m: float = 1.0
-    l: float = 1.0  # noqa: E741  (the thesis' name)
+    l: float = 1.0
     g: float = 9.81
     b: float = 0.01
-    I: float | None = None  # noqa: E741
+    I: float | None = None
 
     def __post_init__(self):
         m = _finite_number(self.m, "m", minimum=0.0, strictly=True)
@@ -190,7 +190,7 @@ def pendulum_delta(x, u, dt: float, params: PendulumParams | None = None, **solv
     return pendulum_step(x_arr, u, dt, params, **solver) - x_arr
 
 
-def tip_distance(x, l: float = 1.0) -> np.ndarray:  # noqa: E741
+def tip_distance(x, l: float = 1.0) -> np.ndarray:
     """Distance of the tip ``(l sin theta, -l cos theta)`` to the upright tip ``(0, l)``.
 
     ``x [..., 2]`` (only the angle ``x[..., 1]`` matters); returns ``d [...]`` =
@@ -203,7 +203,7 @@ def tip_distance(x, l: float = 1.0) -> np.ndarray:  # noqa: E741
     return 2.0 * length * np.abs(np.cos(0.5 * x[..., 1]))
 
 
-def pendulum_cost(x, l: float = 1.0, width: float = 0.5) -> np.ndarray:  # noqa: E741
+def pendulum_cost(x, l: float = 1.0, width: float = 0.5) -> np.ndarray:
     """Saturating cost ``1 - exp(-d^2 / (2 width^2))`` of the tip distance, ``x [..., 2]`` ->
     ``[...]``, in ``[0, 1)``; 0 exactly upright."""
     width = _finite_number(width, "width", minimum=0.0, strictly=True)
@@ -301,13 +301,13 @@ class PendulumODEEnv(gym.Env):
     * v0: initial version (thesis eq. 4.1, state `[omega, theta]`, saturating-cost reward).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 (gym API)
 
     _KWARGS = ("m", "l", "g", "b", "I", "dt", "u_max", "initial_mean", "initial_cov",
                "cost_width", "render_mode", "rtol", "atol")
 
-    def __init__(self, *, m: float = 1.0, l: float = 1.0, g: float = 9.81,  # noqa: E741
-                 b: float = 0.01, I: float | None = None, dt: float = 0.1,  # noqa: E741
+    def __init__(self, *, m: float = 1.0, l: float = 1.0, g: float = 9.81,
+                 b: float = 0.01, I: float | None = None, dt: float = 0.1,
                  u_max: float = 2.5, initial_mean=None, initial_cov=None,
                  cost_width: float = 0.5, render_mode: str | None = None,
                  rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, **unknown):

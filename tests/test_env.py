@@ -1,15 +1,14 @@
 """Tests of the pendulum environment (``pilco_agent.envs``): API, physics, seeding, errors."""
 import dataclasses
 import math
+import subprocess
+import sys
 import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
-from scipy.integrate import odeint
-
-import pilco_agent  # noqa: F401  (registers the environments)
 from pilco_agent.envs import (
     PENDULUM_ID,
     PendulumODEEnv,
@@ -21,6 +20,9 @@ from pilco_agent.envs import (
     pendulum_step,
     tip_distance,
 )
+from scipy.integrate import odeint
+
+import pilco_agent  # noqa: F401  (registers the environments)
 
 # The only warnings Gymnasium's own test-suite allow-lists for its registered environments
 # (tests/envs/test_envs.py, CHECK_ENV_IGNORE_WARNINGS): unbounded observation boxes and a
@@ -245,7 +247,7 @@ def test_small_angle_period():
         dt = 0.005
         expected = 2 * math.pi * math.sqrt((p.m * p.l**2 / 4 + p.I) / (p.m * p.g * p.l / 2))
         assert p.small_angle_period == pytest.approx(expected, rel=1e-14)
-        n = int(round(4.5 * expected / dt))
+        n = round(4.5 * expected / dt)
         env = PendulumODEEnv(dt=dt, b=0.0, **kw)
         traj = _rollout(env, np.zeros(n), options={"initial_mean": [0.0, 0.01],
                                                    "initial_cov": np.zeros((2, 2))})
@@ -441,6 +443,22 @@ def test_make_registered_id_and_module_forms():
         env.close()
     spec = gym.spec(PENDULUM_ID)
     assert spec.entry_point == "pilco_agent.envs.pendulum:PendulumODEEnv"
+
+
+@pytest.mark.parametrize("code", [
+    "import gymnasium, pilco_agent; env = gymnasium.make('pilco/PendulumODE-v0')",
+    "import gymnasium; env = gymnasium.make('pilco_agent.envs:pilco/PendulumODE-v0')",
+    "import gymnasium; env = gymnasium.make('pilco_agent:pilco/PendulumODE-v0')",
+])
+def test_registration_in_a_fresh_interpreter(code):
+    """In-process the id is already registered by this module's imports; a fresh interpreter
+    shows that ``import pilco_agent`` alone, or Gymnasium's module:Id form alone, suffices."""
+    check = code + "; assert type(env.unwrapped).__name__ == 'PendulumODEEnv'; print('ok')"
+    out = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True,
+                         check=False,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
 
 
 @pytest.mark.parametrize("max_steps, expected", [(None, 40), (7, 7)])
