@@ -1,0 +1,454 @@
+"""GPModel and se_moments: Monte Carlo, scikit-learn and finite-difference oracles.
+
+The oracles here are written independently of ``pilco_agent.models.gp``: the kernel, the GP
+posterior and the Monte Carlo estimators are plain numpy in this file.
+"""
+import json
+
+import autograd
+import autograd.numpy as anp
+import numpy as np
+import pytest
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+from pilco_agent.models import NotFittedError
+from pilco_agent.models.gp import GPModel, se_moments, se_moments_reference
+
+N_MC = 200_000
+N_SE = 5.0          # tolerance in Monte Carlo standard errors
+
+
+# ---------------------------------------------------------------------------------------------
+# independent oracles
+# ---------------------------------------------------------------------------------------------
+def se_kernel(A, B, ell, sf2):
+    d2 = (((A[:, None, :] - B[None, :, :]) / ell) ** 2).sum(-1)
+    return sf2 * np.exp(-0.5 * d2)
+
+
+def posterior(Xs, X, Y, ell, sf2, sn2):
+    """Latent GP posterior mean and variance at Xs, [n, E] each (numpy, direct solves)."""
+    E = Y.shape[1]
+    mean = np.empty((Xs.shape[0], E))
+    var = np.empty((Xs.shape[0], E))
+    for a in range(E):
+        K = se_kernel(X, X, ell[a], sf2[a]) + sn2[a] * np.eye(X.shape[0])
+        Ks = se_kernel(X, Xs, ell[a], sf2[a])
+        sol = np.linalg.solve(K, Ks)
+        mean[:, a] = Ks.T @ np.linalg.solve(K, Y[:, a])
+        var[:, a] = sf2[a] - np.sum(Ks * sol, axis=0)
+    return mean, var
+
+
+def sample_gaussian(rng, m, S, n):
+    """Samples of N(m, S) that also work for singular S (eigen-decomposition)."""
+    w, Vec = np.linalg.eigh(0.5 * (S + S.T))
+    root = Vec * np.sqrt(np.clip(w, 0, None))
+    return m + rng.standard_normal((n, m.size)) @ root.T
+
+
+def mc_moments(x, m, f, v=None):
+    """MC estimates and standard errors of E[f], Cov[f] (+ diag E[v]) and Cov[x, f]."""
+    n = x.shape[0]
+    Mh = f.mean(0)
+    df = f - Mh
+    dx = x - m
+    prod = df[:, :, None] * df[:, None, :]
+    if v is not None:
+        prod = prod + np.einsum("na,ab->nab", v, np.eye(f.shape[1]))
+    Vh = prod.mean(0)
+    cprod = dx[:, :, None] * df[:, None, :]
+    Ch = cprod.mean(0)
+    se = lambda z: z.std(0) / np.sqrt(n)
+    return (Mh, se(f)), (Vh, se(prod)), (Ch, se(cprod))
+
+
+def assert_within_se(est, se, value, what, abs_tol=1e-10):
+    err = np.abs(np.asarray(value) - est)
+    tol = N_SE * se + abs_tol
+    assert np.all(err <= tol), f"{what}: max err/tol {np.max(err / tol):.3g}\n{value}\n{est}"
+
+
+def make_problem(rng, N=20, D=3, E=2):
+    X = rng.normal(size=(N, D))
+    ell = np.exp(0.3 * rng.normal(size=(E, D)))
+    sf2 = np.exp(0.5 * rng.normal(size=E))
+    sn2 = 0.05 * sf2
+    W = rng.normal(size=(D, E))
+    Y = np.sin(X @ W) + 0.1 * rng.normal(size=(N, E))
+    return X, Y, ell, sf2, sn2
+
+
+def covariances(rng, D, ell):
+    """Broad, narrow, near-singular and exactly singular input covariances."""
+    A = rng.normal(size=(D, D))
+    base = A @ A.T / D
+    v = rng.normal(size=D)
+    s = ell.min()
+    return {
+        "broad": 4.0 * s ** 2 * base + s ** 2 * np.eye(D),
+        "narrow": 1e-4 * base,
+        "near_singular": 0.5 * np.outer(v, v) + 1e-10 * np.eye(D),
+        "singular": 0.3 * np.outer(v, v) + 0.2 * np.outer(A[0], A[0]),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# moments against Monte Carlo
+# ---------------------------------------------------------------------------------------------
+COV_CASES = ["broad", "narrow", "near_singular", "singular"]
+
+
+@pytest.mark.parametrize("case", COV_CASES)
+def test_mean_function_moments_match_monte_carlo(case):
+    """iK=None: the deterministic function sum_i beta_ai k_a(X_i, x) (the RBF-policy case)."""
+    rng = np.random.default_rng(1)
+    N, D, E = 12, 3, 3
+    X = rng.normal(size=(N, D))
+    beta = rng.normal(size=(E, N))
+    ell = np.exp(0.3 * rng.normal(size=(E, D)))
+    sf2 = np.exp(0.3 * rng.normal(size=E))
+    m = 0.3 * rng.normal(size=D)
+    S = covariances(rng, D, ell)[case]
+    M, V, C = se_moments(m, S, X, beta, ell, sf2)
+    x = sample_gaussian(np.random.default_rng(2), m, S, N_MC)
+    f = np.stack([se_kernel(x, X, ell[a], sf2[a]) @ beta[a] for a in range(E)], axis=1)
+    (Mh, sM), (Vh, sV), (Ch, sC) = mc_moments(x, m, f)
+    assert_within_se(Mh, sM, M, f"M ({case})")
+    assert_within_se(Vh, sV, V, f"V ({case})")
+    assert_within_se(Ch, sC, C, f"C ({case})")
+    np.testing.assert_allclose(V, V.T, atol=1e-14)
+
+
+@pytest.mark.parametrize("case", COV_CASES)
+def test_gp_predict_moments_match_monte_carlo(case):
+    """With iK: E_x[mu(x)], Cov = Cov_x[mu(x)] + E_x[diag var(x)], C = Cov[x, mu(x)]."""
+    rng = np.random.default_rng(3)
+    X, Y, ell, sf2, sn2 = make_problem(rng)
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+    m = X.mean(0) + 0.2 * rng.normal(size=X.shape[1])
+    S = covariances(rng, X.shape[1], ell)[case]
+    M, V, C = model.predict_moments(m, S)
+    x = sample_gaussian(np.random.default_rng(4), m, S, N_MC)
+    mu, var = posterior(x, X, Y, ell, sf2, sn2)
+    (Mh, sM), (Vh, sV), (Ch, sC) = mc_moments(x, m, mu, var)
+    assert_within_se(Mh, sM, M, f"M ({case})")
+    assert_within_se(Vh, sV, V, f"V ({case})")
+    assert_within_se(Ch, sC, C, f"C ({case})")
+    np.testing.assert_allclose(V, V.T, atol=1e-14)
+    assert np.linalg.eigvalsh(V).min() > -1e-12
+
+
+def test_monte_carlo_check_rejects_the_printed_typos():
+    """The MC tolerance is tight enough to reject eq. 2.23 as printed (Q times det(R)^(+1/2)
+    instead of det(R)^(-1/2)) and eq. 2.31 as printed (tr(iK) instead of tr(iK Q))."""
+    rng = np.random.default_rng(5)
+    X, Y, ell, sf2, sn2 = make_problem(rng)
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+    m = X.mean(0)
+    S = covariances(rng, X.shape[1], ell)["broad"]
+    M, V, C = model.predict_moments(m, S)
+    x = sample_gaussian(np.random.default_rng(6), m, S, N_MC)
+    mu, var = posterior(x, X, Y, ell, sf2, sn2)
+    _, (Vh, sV), _ = mc_moments(x, m, mu, var)
+    assert_within_se(Vh[0, 0], sV[0, 0], V[0, 0], "correct V_00")
+    det_R = np.linalg.det(S @ np.diag(2 / ell[0] ** 2) + np.eye(X.shape[1]))
+    # V_00 + M_0^2 - sf2_0 = beta^T Q beta - tr(iK Q) is linear in Q; the typo scales Q by det R
+    printed_223 = V[0, 0] + (det_R - 1) * (V[0, 0] + M[0] ** 2 - sf2[0])
+    K = se_kernel(X, X, ell[0], sf2[0]) + sn2[0] * np.eye(X.shape[0])
+    iK = np.linalg.inv(K)
+    # printed eq. 2.31: alpha^2 - tr(iK) + beta^T Q beta - M^2; with the exact moments of the
+    # mean function (iK=None) beta^T Q beta - M^2 is available without the trace term
+    beta = np.linalg.solve(K, Y[:, 0])
+    _, Vmean, _ = se_moments(m, S, X, beta[None], ell[:1], sf2[:1])
+    printed_231 = sf2[0] - np.trace(iK) + Vmean[0, 0]
+    for wrong, what in ((printed_223, "printed eq. 2.23"), (printed_231, "printed eq. 2.31")):
+        with pytest.raises(AssertionError):
+            assert_within_se(Vh[0, 0], sV[0, 0], wrong, what)
+
+
+# ---------------------------------------------------------------------------------------------
+# point predictions
+# ---------------------------------------------------------------------------------------------
+def test_point_predictions_equal_sklearn():
+    rng = np.random.default_rng(7)
+    X, Y, ell, sf2, sn2 = make_problem(rng, N=30, D=4, E=2)
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+    Xs = rng.normal(size=(50, 4))
+    mean, var = model.predict(Xs, include_noise=True)
+    mean_f, var_f = model.predict(Xs)
+    for a in range(2):
+        kern = (ConstantKernel(sf2[a], constant_value_bounds="fixed")
+                * RBF(ell[a], length_scale_bounds="fixed")
+                + WhiteKernel(sn2[a], noise_level_bounds="fixed"))
+        gpr = GaussianProcessRegressor(kern, alpha=0.0, optimizer=None, normalize_y=False)
+        gpr.fit(X, Y[:, a])
+        mu, sd = gpr.predict(Xs, return_std=True)
+        np.testing.assert_allclose(mean[:, a], mu, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(var[:, a], sd ** 2, rtol=0, atol=1e-8)   # sklearn adds noise
+        np.testing.assert_allclose(var_f[:, a], sd ** 2 - sn2[a], rtol=0, atol=1e-8)
+    np.testing.assert_array_equal(mean, mean_f)
+
+
+def test_zero_input_covariance_recovers_point_predictions():
+    rng = np.random.default_rng(8)
+    X, Y, ell, sf2, sn2 = make_problem(rng)
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+    m = rng.normal(size=3)
+    mean, var = model.predict(m[None])
+    for scale in (0.0, 1e-12):
+        M, V, C = model.predict_moments(m, scale * np.eye(3))
+        np.testing.assert_allclose(M, mean[0], rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(V, np.diag(var[0]), rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(C, 0.0, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------------------------
+# gradients
+# ---------------------------------------------------------------------------------------------
+def _weights(rng, E, D):
+    return rng.normal(size=E), rng.normal(size=(E, E)), rng.normal(size=(D, E))
+
+
+def _scalar(outputs, w):
+    M, V, C = outputs
+    return anp.sum(w[0] * M) + anp.sum(w[1] * V) + anp.sum(w[2] * C)
+
+
+def _fd(f, x, h, sym=False):
+    """Central finite differences of scalar f at array x (symmetric perturbation if sym)."""
+    g = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        if sym and idx[0] > idx[1]:
+            continue
+        d = np.zeros_like(x)
+        d[idx] = h
+        if sym:
+            d[idx[::-1]] = h
+        val = (f(x + d) - f(x - d)) / (2 * h)
+        if sym and idx[0] != idx[1]:
+            g[idx] = g[idx[::-1]] = val / 2
+        else:
+            g[idx] = val
+    return g
+
+
+def _rel_err(a, b):
+    return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300)
+
+
+@pytest.mark.parametrize("case", ["broad", "near_singular"])
+def test_predict_moments_gradients_match_finite_differences(case):
+    rng = np.random.default_rng(9)
+    X, Y, ell, sf2, sn2 = make_problem(rng, N=15)
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+    m = X.mean(0) + 0.3 * rng.normal(size=3)
+    S = covariances(rng, 3, ell)[case]
+    w = _weights(rng, 2, 3)
+    f_m = lambda mm: _scalar(model.predict_moments(mm, S), w)
+    f_S = lambda SS: _scalar(model.predict_moments(m, SS), w)
+    # finite differences straight on se_moments: a perturbation of a near-singular S may leave
+    # the PSD cone, which predict_moments' input check (rightly) rejects
+    f_S_raw = lambda SS: _scalar(se_moments(m, SS, model.X, model.beta, model.lengthscales,
+                                            model.signal_variance, model.iK), w)
+    g_m = autograd.grad(f_m)(m)
+    g_S = autograd.grad(f_S)(S)
+    assert _rel_err(g_m, _fd(f_m, m, 1e-5)) < 1e-5
+    assert _rel_err(g_S, _fd(f_S_raw, S, 1e-5, sym=True)) < 1e-5
+    np.testing.assert_allclose(g_S, g_S.T, atol=1e-14)
+
+
+@pytest.mark.parametrize("with_iK", [False, True])
+def test_se_moments_parameter_gradients_match_finite_differences(with_iK):
+    """Gradients w.r.t. X, beta, lengthscales, signal_variance (RBF-policy parameters)."""
+    rng = np.random.default_rng(10)
+    N, D, E = 8, 3, 2
+    X = rng.normal(size=(N, D))
+    beta = rng.normal(size=(E, N))
+    ell = np.exp(0.3 * rng.normal(size=(E, D)))
+    sf2 = np.exp(0.3 * rng.normal(size=E))
+    iK = None
+    if with_iK:
+        iK = np.stack([np.linalg.inv(se_kernel(X, X, ell[a], sf2[a]) + 0.1 * np.eye(N))
+                       for a in range(E)])
+    m = 0.2 * rng.normal(size=D)
+    S = covariances(rng, D, ell)["broad"]
+    w = _weights(rng, E, D)
+    args = [m, S, X, beta, ell, sf2, iK]
+    for argnum in (2, 3, 4, 5):
+        def f(v, argnum=argnum):
+            a = list(args)
+            a[argnum] = v
+            return _scalar(se_moments(*a), w)
+        g = autograd.grad(f)(args[argnum])
+        assert _rel_err(g, _fd(f, args[argnum], 1e-5)) < 1e-5, f"argnum {argnum}"
+
+
+@pytest.mark.parametrize("with_iK", [False, True])
+def test_custom_vjp_matches_autograd_reference(with_iK):
+    """se_moments' hand-written VJP against autograd's trace of se_moments_reference."""
+    rng = np.random.default_rng(11)
+    N, D, E = 25, 4, 3
+    X = rng.normal(size=(N, D))
+    beta = rng.normal(size=(E, N))
+    ell = np.exp(0.3 * rng.normal(size=(E, D)))
+    sf2 = np.exp(0.3 * rng.normal(size=E))
+    iK = None
+    if with_iK:
+        iK = np.stack([np.linalg.inv(se_kernel(X, X, ell[a], sf2[a]) + 0.1 * np.eye(N))
+                       for a in range(E)])
+    m = 0.2 * rng.normal(size=D)
+    for S in covariances(rng, D, ell).values():
+        args = (m, S, X, beta, ell, sf2, iK)
+        w = _weights(rng, E, D)
+        for fast, ref in zip(se_moments(*args), se_moments_reference(*args)):
+            np.testing.assert_allclose(fast, ref, rtol=1e-10, atol=1e-12)
+        argnums = tuple(range(7 if with_iK else 6))
+        g_fast = autograd.grad(lambda *a: _scalar(se_moments(*a), w), argnums)(*args)
+        g_ref = autograd.grad(lambda *a: _scalar(se_moments_reference(*a), w), argnums)(*args)
+        for k, (a, b) in enumerate(zip(g_fast, g_ref)):
+            assert _rel_err(a, b) < 1e-9, f"argnum {k}"
+
+
+def test_gradient_through_two_chained_steps():
+    """The primitive composes: gradient of a 2-step propagation matches finite differences."""
+    rng = np.random.default_rng(12)
+    X, Y, ell, sf2, sn2 = make_problem(rng, N=15, D=2, E=2)
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+
+    def two_steps(m0):
+        S0 = 0.1 * np.eye(2)
+        M, V, C = model.predict_moments(m0, S0)
+        m1 = m0 + M
+        S1 = S0 + V + C + anp.transpose(C)
+        M2, V2, _ = model.predict_moments(m1, S1)
+        return anp.sum(M2) + anp.sum(V2)
+
+    m0 = np.array([0.1, -0.2])
+    assert _rel_err(autograd.grad(two_steps)(m0), _fd(two_steps, m0, 1e-5)) < 1e-5
+
+
+# ---------------------------------------------------------------------------------------------
+# fitting
+# ---------------------------------------------------------------------------------------------
+def _known_data(rng, N=80, noise=0.1):
+    X = rng.uniform(-3, 3, size=(N, 2))
+    Y = np.stack([np.sin(X[:, 0]), 0.5 * np.cos(0.5 * X[:, 0])], axis=1)
+    return X, Y + noise * rng.normal(size=Y.shape)
+
+
+def test_fit_recovers_reasonable_hyperparameters():
+    rng = np.random.default_rng(13)
+    X, Y = _known_data(rng)
+    model = GPModel(n_restarts=1, seed=0).fit(X, Y)
+    ell, sn2 = model.lengthscales, model.noise_variance
+    assert np.all(ell[:, 1] > 3 * ell[:, 0])            # x_1 is irrelevant
+    assert 0.4 < ell[0, 0] < 3.0                        # sin(x): length-scale ~ 1
+    np.testing.assert_allclose(sn2, 0.01, rtol=0.6)     # true noise variance 0.01
+    assert np.all(np.isfinite(model.fit_info["nlml"]))
+    Xs = rng.uniform(-2.5, 2.5, size=(200, 2))
+    mean, _ = model.predict(Xs)
+    assert np.sqrt(np.mean((mean[:, 0] - np.sin(Xs[:, 0])) ** 2)) < 0.06
+    json.dumps(model.fit_info)                          # JSON-able
+
+
+def test_restarts_never_make_the_objective_worse():
+    rng = np.random.default_rng(14)
+    X, Y = _known_data(rng, N=40, noise=0.3)
+    base = GPModel(n_restarts=0, max_iter=15, seed=1).fit(X, Y)
+    more = GPModel(n_restarts=4, max_iter=15, seed=1).fit(X, Y)
+    for a in range(2):
+        assert more.fit_info["objective"][a] <= base.fit_info["objective"][a] + 1e-12
+        assert more.fit_info["objective"][a] == min(more.fit_info["objective_per_run"][a])
+        assert len(more.fit_info["objective_per_run"][a]) == 5
+
+
+def test_snr_penalty_bounds_signal_to_noise_ratio():
+    rng = np.random.default_rng(15)
+    X = rng.uniform(-3, 3, size=(40, 1))
+    Y = np.sin(X)                                        # noise-free
+    pen = GPModel(n_restarts=0, seed=0).fit(X, Y)
+    free = GPModel(n_restarts=0, seed=0, snr_penalty=False).fit(X, Y)
+    snr = lambda mdl: np.sqrt(mdl.signal_variance / mdl.noise_variance)[0]
+    assert snr(pen) < 1000
+    assert snr(free) > snr(pen)
+
+
+def test_duplicates_and_constant_targets_do_not_crash():
+    rng = np.random.default_rng(16)
+    X0 = rng.normal(size=(10, 2))
+    X = np.concatenate([X0, X0, X0 + 1e-13, X0[:1].repeat(5, 0)])
+    Y = np.stack([np.sin(X[:, 0]), np.full(X.shape[0], 0.7), np.zeros(X.shape[0])], axis=1)
+    model = GPModel(n_restarts=1, seed=0).fit(X, Y)
+    mean, var = model.predict(X0)
+    assert np.all(np.isfinite(mean)) and np.all(var >= 0)
+    np.testing.assert_allclose(mean[:, 1], 0.7, atol=0.05)
+    np.testing.assert_allclose(mean[:, 2], 0.0, atol=1e-8)
+    M, V, C = model.predict_moments(X0[0], 0.01 * np.eye(2))
+    assert np.all(np.isfinite(M)) and np.all(np.isfinite(V)) and np.all(np.isfinite(C))
+    assert np.linalg.eigvalsh(V).min() > -1e-10
+    # exact duplicates with zero noise need the robust Cholesky's jitter
+    tight = GPModel.from_hyperparameters(X, Y[:, :1], np.ones((1, 2)), [1.0], [0.0])
+    assert tight.fit_info["jitter_escalations"] > 0
+    assert np.all(np.isfinite(tight.predict(X0)[0]))
+
+
+# ---------------------------------------------------------------------------------------------
+# errors and persistence
+# ---------------------------------------------------------------------------------------------
+def test_bad_inputs_raise_clear_errors():
+    rng = np.random.default_rng(17)
+    X, Y, ell, sf2, sn2 = make_problem(rng)
+    with pytest.raises(NotFittedError):
+        GPModel().predict(X)
+    with pytest.raises(NotFittedError):
+        GPModel().predict_moments(np.zeros(3), np.eye(3))
+    Xn = X.copy()
+    Xn[0, 0] = np.nan
+    with pytest.raises(ValueError, match="X contains NaN"):
+        GPModel().fit(Xn, Y)
+    Yn = Y.copy()
+    Yn[1, 1] = np.inf
+    with pytest.raises(ValueError, match="Y contains NaN"):
+        GPModel().fit(X, Yn)
+    with pytest.raises(ValueError, match="same number of rows"):
+        GPModel().fit(X, Y[:-1])
+    with pytest.raises(ValueError, match="lengthscales"):
+        GPModel.from_hyperparameters(X, Y, ell[:, :2], sf2, sn2)
+    with pytest.raises(ValueError, match="lengthscales must be positive"):
+        GPModel.from_hyperparameters(X, Y, -ell, sf2, sn2)
+    with pytest.raises(ValueError):
+        GPModel(n_restarts=-1)
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        model.predict_moments(np.zeros(3), np.diag([1.0, -0.5, 1.0]))
+    with pytest.raises(ValueError, match="symmetric"):
+        model.predict_moments(np.zeros(3), np.array([[1, 0.5, 0], [0, 1, 0], [0, 0, 1.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        model.predict_moments(np.zeros(2), np.eye(2))
+    with pytest.raises(ValueError, match="NaN"):
+        model.predict_moments(np.array([0, np.nan, 0]), np.eye(3))
+    with pytest.raises(ValueError, match="X must have shape"):
+        model.predict(np.zeros((4, 2)))
+    with pytest.raises(TypeError, match="rng"):
+        GPModel().fit(X, Y, rng=3)
+
+
+def test_save_round_trip_gives_identical_predictions(tmp_path):
+    rng = np.random.default_rng(18)
+    X, Y = _known_data(rng, N=30)
+    model = GPModel(n_restarts=0, max_iter=30, seed=3).fit(X, Y)
+    path = tmp_path / "gp.npz"
+    np.savez(path, **model.get_arrays())
+    config = json.loads(json.dumps(model.get_config()))
+    with np.load(path, allow_pickle=False) as data:
+        loaded = GPModel.from_saved(config, dict(data))
+    Xs = rng.normal(size=(20, 2))
+    for a, b in zip(model.predict(Xs), loaded.predict(Xs)):
+        np.testing.assert_array_equal(a, b)
+    m, S = np.array([0.1, 0.2]), np.array([[0.3, 0.1], [0.1, 0.2]])
+    for a, b in zip(model.predict_moments(m, S), loaded.predict_moments(m, S)):
+        np.testing.assert_array_equal(a, b)
+    assert loaded.get_config() == model.get_config()
+    assert loaded.name == "gp"
