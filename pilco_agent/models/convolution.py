@@ -60,6 +60,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 from autograd import make_vjp
+from threadpoolctl import threadpool_limits
 
 from pilco_agent._validation import as_float_array, check_mean_cov, check_training_data
 from pilco_agent.linalg import FactorizationError, cho_solve, robust_cholesky
@@ -419,11 +420,15 @@ class ConvolutionProcessModel(DynamicsModel):
             return nll, g
 
         runs, best = [], None
+        # Multi-threaded BLAS on matrices this small mostly spins (5x slower fits measured on a
+        # loaded 2-core machine), so the optimisation runs single-threaded below E N = 1500.
+        limit = 1 if E * N <= 1500 else None
         for k in range(self.n_restarts + 1):
             start = self._perturb(init, rng, 0.05 if k == 0 else 0.7, R)
             theta0 = np.clip(pack_params(start), lo + 1e-9, hi - 1e-9)
-            res = scipy.optimize.minimize(objective, theta0, jac=True, method="L-BFGS-B",
-                                          bounds=bounds, options={"maxiter": self.max_iter})
+            with threadpool_limits(limits=limit, user_api="blas"):
+                res = scipy.optimize.minimize(objective, theta0, jac=True, method="L-BFGS-B",
+                                              bounds=bounds, options={"maxiter": self.max_iter})
             nll = float(res.fun)
             runs.append({"nll": nll, "n_iter": int(res.nit), "success": bool(res.success),
                          "message": str(res.message)})
@@ -456,11 +461,7 @@ class ConvolutionProcessModel(DynamicsModel):
         missing = [k for k in PARAM_NAMES if k not in params]
         if missing:
             raise ValueError(f"params is missing {missing}")
-        R = np.shape(params["amplitude"])[1] if np.ndim(params["amplitude"]) == 2 else -1
-        if R != self.n_latent:
-            raise ValueError(f"params['amplitude'] must have shape [{E}, {self.n_latent}], got "
-                             f"{list(np.shape(params['amplitude']))}")
-        shapes = param_shapes(E, R, D)
+        shapes = param_shapes(E, self.n_latent, D)
         clean = {k: as_float_array(params[k], f"params[{k!r}]", shape=shapes[k])
                  for k in PARAM_NAMES}
         self._condition(X, Y, clean)
