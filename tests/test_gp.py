@@ -452,3 +452,18 @@ def test_save_round_trip_gives_identical_predictions(tmp_path):
         np.testing.assert_array_equal(a, b)
     assert loaded.get_config() == model.get_config()
     assert loaded.name == "gp"
+
+
+def test_traced_calls_do_not_leak_forward_caches():
+    import pilco_agent.models.gp as gp_module
+
+    rng = np.random.default_rng(19)
+    X, Y, ell, sf2, sn2 = make_problem(rng, N=10)
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+    before = len(gp_module._PENDING_CACHE)
+    f = lambda mm: anp.sum(model.predict_moments(mm, 0.1 * np.eye(3))[1])
+    for _ in range(3):
+        autograd.grad(f)(np.zeros(3))
+        autograd.value_and_grad(f)(np.ones(3))
+    model.predict_moments(np.zeros(3), np.eye(3))
+    assert len(gp_module._PENDING_CACHE) == before

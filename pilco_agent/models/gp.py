@@ -125,61 +125,69 @@ def se_moments_reference(m, S, X, beta, lengthscales, signal_variance, iK=None):
 # fast implementation: numpy forward + hand-written VJP
 # ---------------------------------------------------------------------------------------------
 def _forward(m, S, X, beta, ell, sf2, iK, keep=False):
-    """Numpy forward pass; returns ``(M, V, C)`` and, with ``keep``, the intermediates."""
+    """Numpy forward pass; returns ``(M, V, C, cache)`` (``cache`` only with ``keep``)."""
     E, D = ell.shape
+    N = X.shape[0]
     ia, ib, is_diag, diag_pos, scatter = _pairs(E)
     eye = np.eye(D)
     S = 0.5 * (S + S.T)
     inp = X - m
     iL = 1.0 / ell
+    # mean and input-output covariance
     B = S[None] * iL[:, :, None] * iL[:, None, :] + eye
-    Binv = np.linalg.inv(B)
-    Psi = iL[:, :, None] * Binv * iL[:, None, :]
+    Psi = iL[:, :, None] * np.linalg.inv(B) * iL[:, None, :]    # (S + Lambda_a)^-1
     logdetB = np.linalg.slogdet(B)[1]
-    inpPsi = np.einsum("nd,edf->enf", inp, Psi)
+    inpPsi = inp @ Psi                                           # [E, N, D]
     q = sf2[:, None] * np.exp(-0.5 * logdetB[:, None] - 0.5 * np.einsum("enf,nf->en", inpPsi, inp))
     bq = beta * q
     M = bq.sum(axis=1)
     r = bq @ inp                                                 # nu^T bq_a, [E, D]
     y = np.einsum("edf,ef->ed", Psi, r)                          # Psi_a r_a
     C = S @ y.T
-
-    lam = iL[ia] ** 2 + iL[ib] ** 2
-    dab = np.sqrt(lam)
+    # covariance, pairs a <= b
+    dab = np.sqrt(iL[ia] ** 2 + iL[ib] ** 2)
     dd = dab[:, :, None] * dab[:, None, :]
-    Ssym = S[None] * dd + eye
+    Ssym = S[None] * dd + eye                                    # I + D S D
     A = np.linalg.inv(Ssym)
-    Pm = (eye - A) / dd
+    Pm = (eye - A) / dd                                          # R^-1 S
     logdetR = np.linalg.slogdet(Ssym)[1]
-    U = inp[None] * iL[:, None, :] ** 2
+    U = inp[None] * iL[:, None, :] ** 2                          # Lambda_a^-1 nu, [E, N, D]
     logk = np.log(sf2)[:, None] - 0.5 * np.einsum("end,nd->en", U, inp)
     Ua, Ub = U[ia], U[ib]
     UaP = Ua @ Pm                                                # [P, N, D]
     UbP = Ub @ Pm
     ha = logk[ia] + 0.5 * np.einsum("pnd,pnd->pn", UaP, Ua) - 0.5 * logdetR[:, None]
     hb = logk[ib] + 0.5 * np.einsum("pnd,pnd->pn", UbP, Ub)
-    expo = UaP @ Ub.transpose(0, 2, 1)
-    expo += ha[:, :, None]
-    expo += hb[:, None, :]
-    Q = np.exp(expo, out=expo)                                   # [P, N, N]
-    Qbb = np.einsum("pnk,pk->pn", Q, beta[ib])                   # Q_ab beta_b, [P, N]
+    ones = np.ones((ia.size, N, 1))
+    # one GEMM for the whole exponent: [UaP, ha, 1] [Ub, 1, hb]^T
+    left = np.concatenate([UaP, ha[:, :, None], ones], axis=2)
+    right = np.concatenate([Ub, ones, hb[:, :, None]], axis=2)
+    Q = left @ right.transpose(0, 2, 1)
+    np.exp(Q, out=Q)                                             # [P, N, N]
+    Qbb = (Q @ beta[ib][:, :, None])[:, :, 0]                    # Q_ab beta_b, [P, N]
     vals = np.einsum("pn,pn->p", beta[ia], Qbb) - M[ia] * M[ib]
+    iKQ = None
     if iK is not None:
-        vals[diag_pos] += sf2 - np.einsum("enk,enk->e", iK, Q[diag_pos])
+        iKQ = iK * Q[diag_pos]                                   # [E, N, N], symmetric
+        vals[diag_pos] += sf2 - iKQ.sum(axis=(1, 2))
     V = (scatter @ vals).reshape(E, E)
     if not keep:
         return M, V, C, None
     cache = dict(S=S, inp=inp, iL=iL, Psi=Psi, inpPsi=inpPsi, q=q, bq=bq, r=r, y=y,
-                 dab=dab, dd=dd, A=A, Pm=Pm, U=U, UaP=UaP, UbP=UbP, Q=Q, Qbb=Qbb, M=M)
+                 dab=dab, dd=dd, A=A, Pm=Pm, U=U, UaP=UaP, UbP=UbP, Q=Q, Qbb=Qbb, iKQ=iKQ, M=M)
     return M, V, C, cache
 
 
-def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK):
-    """VJP of ``(M, V, C)`` w.r.t. ``(m, S, X, beta, ell, sf2, iK)`` given the forward cache."""
+def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True):
+    """VJP of ``(M, V, C)`` w.r.t. ``(m, S, X, beta, ell, sf2, iK)`` given the forward cache.
+
+    Every ``[P, N, N]`` operation is a GEMM/GEMV on the cached ``Q`` (``H = W o Q`` with
+    ``W = g beta_a beta_b^T - [a = b] g iK_a`` is never formed).
+    """
     E, D = ell.shape
     ia, ib, is_diag, diag_pos, _ = _pairs(E)
     inp, iL, Psi, q, bq, M = c["inp"], c["iL"], c["Psi"], c["q"], c["bq"], c["M"]
-    Q, U = c["Q"], c["U"]
+    Q, U, Qbb, iKQ = c["Q"], c["U"], c["Qbb"], c["iKQ"]
     Sbar = np.zeros((D, D))
     inpbar = np.zeros_like(inp)
     ellbar = np.zeros_like(ell)
@@ -191,28 +199,36 @@ def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK):
     gV = np.asarray(gV)
     gp = gV[ia, ib] + np.where(is_diag, 0.0, gV[ib, ia])        # [P]
     gM = gM - (gV + gV.T) @ M
-    W = gp[:, None, None] * (beta[ia][:, :, None] * beta[ib][:, None, :])
+    ba, bb = beta[ia], beta[ib]
+    Ua, Ub, UaP, UbP, Pm = U[ia], U[ib], c["UaP"], c["UbP"], c["Pm"]
+    Qta = (ba[:, None, :] @ Q)[:, 0, :]                          # Q_ab^T beta_a, [P, N]
+    np.add.at(betabar, ia, gp[:, None] * Qbb)
+    np.add.at(betabar, ib, gp[:, None] * Qta)
+    # H = W o Q: row sums rs, column sums cs, H Ub and H^T UaP
+    rs = gp[:, None] * ba * Qbb
+    cs = gp[:, None] * bb * Qta
+    HUb = (gp[:, None, None] * ba[:, :, None]) * (Q @ (bb[:, :, None] * Ub))
+    HtUaP = (gp[:, None, None] * bb[:, :, None]) * (Q.transpose(0, 2, 1) @ (ba[:, :, None] * UaP))
     if iK is not None:
         gd = gp[diag_pos]
         sf2bar += gd
-        W[diag_pos] -= gd[:, None, None] * iK
-        iKbar = -gd[:, None, None] * Q[diag_pos]
-    # beta from beta_a^T Q beta_b (Q_ab beta_b is cached)
-    np.add.at(betabar, ia, gp[:, None] * c["Qbb"])
-    np.add.at(betabar, ib, gp[:, None] * np.einsum("pnk,pn->pk", Q, beta[ia]))
-    H = W * Q                                                    # d/d expo, [P, N, N]
-    rs = H.sum(axis=2)
-    cs = H.sum(axis=1)
+        Ud = U                                                   # Ua = Ub = U_a on the diagonal
+        prod = iKQ @ np.concatenate([Ud, UaP[diag_pos], np.ones((E, inp.shape[0], 1))], axis=2)
+        rsd = gd[:, None] * prod[:, :, 2 * D]                    # iKQ symmetric: rows = columns
+        rs[diag_pos] -= rsd
+        cs[diag_pos] -= rsd
+        HUb[diag_pos] -= gd[:, None, None] * prod[:, :, :D]
+        HtUaP[diag_pos] -= gd[:, None, None] * prod[:, :, D:2 * D]
+        if want_iK:
+            iKbar = -gd[:, None, None] * Q[diag_pos]
     ldbar = -0.5 * rs.sum(axis=1)                                # d/d logdet(I + D S D)
-    Ua, Ub, UaP, UbP, Pm = U[ia], U[ib], c["UaP"], c["UbP"], c["Pm"]
-    HUb = H @ Ub                                                 # [P, N, D]
     Pbar = (0.5 * np.einsum("pn,pnd,pnf->pdf", rs, Ua, Ua)
             + 0.5 * np.einsum("pn,pnd,pnf->pdf", cs, Ub, Ub)
             + Ua.transpose(0, 2, 1) @ HUb)
     Pbar = 0.5 * (Pbar + Pbar.transpose(0, 2, 1))
     Ubar = np.zeros_like(U)
     np.add.at(Ubar, ia, rs[:, :, None] * UaP + HUb @ Pm)
-    np.add.at(Ubar, ib, cs[:, :, None] * UbP + H.transpose(0, 2, 1) @ UaP)
+    np.add.at(Ubar, ib, cs[:, :, None] * UbP + HtUaP)
     logkbar = np.zeros((E, inp.shape[0]))
     np.add.at(logkbar, ia, rs)
     np.add.at(logkbar, ib, cs)
@@ -259,29 +275,46 @@ def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK):
     return mbar, Sbar, inpbar, betabar, ellbar, sf2bar, iKbar
 
 
+# Forward intermediates of traced calls, handed from the primitive to its VJP maker (autograd
+# calls the maker right after the forward pass, with the very output object), keyed by id.
+_PENDING_CACHE: dict = {}
+
+
 @primitive
 def _se_moments_flat(m, S, X, beta, ell, sf2, iK):
-    """``[M, V.ravel(), C.ravel()]`` as one flat array (one autograd node for all outputs)."""
-    M, V, C, _ = _forward(m, S, X, beta, ell, sf2, iK)
-    return np.concatenate([M, V.ravel(), C.ravel()])
+    """``[M, V.ravel(), C.ravel()]`` as one flat array (one autograd node for all outputs).
+
+    Only called on traced inputs (see :func:`se_moments`), so it keeps the intermediates.
+    """
+    M, V, C, cache = _forward(m, S, X, beta, ell, sf2, iK, keep=True)
+    flat = np.concatenate([M, V.ravel(), C.ravel()])
+    _PENDING_CACHE[id(flat)] = cache
+    return flat
 
 
 def _se_moments_vjp(argnums, ans, args, kwargs):
     m, S, X, beta, ell, sf2, iK = args
     E, D = ell.shape
-    _, _, _, cache = _forward(m, S, X, beta, ell, sf2, iK, keep=True)
+    cache = _PENDING_CACHE.pop(id(ans), None)
+    if cache is None:                                            # not from our forward: redo it
+        cache = _forward(m, S, X, beta, ell, sf2, iK, keep=True)[3]
 
     def vjp(g):
         gM = g[:E]
         gV = g[E:E + E * E].reshape(E, E)
         gC = g[E + E * E:].reshape(D, E)
-        grads = _backward(cache, gM, gV, gC, m, S, X, beta, ell, sf2, iK)
+        grads = _backward(cache, gM, gV, gC, m, S, X, beta, ell, sf2, iK,
+                          want_iK=6 in argnums)
         return tuple(grads[i] for i in argnums)
 
     return vjp
 
 
 defvjp_argnums(_se_moments_flat, _se_moments_vjp)
+
+
+def _is_boxed(*values) -> bool:
+    return any(type(v).__module__.startswith("autograd") for v in values)
 
 
 def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None):
@@ -300,10 +333,16 @@ def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None):
     ``alpha_a^2 - tr(iK_a Q_aa)``.
 
     An ``autograd`` primitive with an analytic VJP for every argument (``iK`` included); ``S`` is
-    symmetrised first, so its gradient is symmetric. No input validation (hot path): callers
-    validate at their public boundary.
+    symmetrised first, so its gradient is symmetric. Untraced calls run the plain numpy forward.
+    No input validation (hot path): callers validate at their public boundary.
     """
     E, D = np.shape(lengthscales)
+    if not _is_boxed(m, S, X, beta, lengthscales, signal_variance, iK):
+        M, V, C, _ = _forward(np.asarray(m, float), np.asarray(S, float), np.asarray(X, float),
+                              np.asarray(beta, float), np.asarray(lengthscales, float),
+                              np.asarray(signal_variance, float),
+                              None if iK is None else np.asarray(iK, float))
+        return M, V, C
     flat = _se_moments_flat(m, S, X, beta, lengthscales, signal_variance, iK)
     M = flat[:E]
     V = anp.reshape(flat[E:E + E * E], (E, E))
