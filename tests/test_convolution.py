@@ -16,8 +16,9 @@ from autograd import grad
 
 from pilco_agent.models.base import NotFittedError
 from pilco_agent.models.convolution import (PARAM_NAMES, ConvolutionProcessModel, _nll_and_grad,
-                                            cp_kernel, cp_neg_log_marginal_likelihood,
-                                            cp_prior_cov, pack_params, param_shapes)
+                                            cp_kernel, cp_moments, cp_moments_reference,
+                                            cp_neg_log_marginal_likelihood, cp_prior_cov,
+                                            pack_params, param_shapes)
 from tests.mc import assert_grad_close, assert_mean_close, central_fd, random_cov
 
 
@@ -214,6 +215,19 @@ def test_predict_moments_against_monte_carlo(model, case):
     assert_mean_close(c, C.ravel(), what=f"{case} input-output covariance")
     assert np.allclose(Cov, Cov.T)
     assert np.linalg.eigvalsh(Cov).min() > -1e-10
+
+
+@pytest.mark.parametrize("E, R, D", [(1, 1, 3), (2, 1, 4), (3, 2, 2), (2, 3, 2)])
+def test_distinct_pair_moments_match_reference(E, R, D):
+    """cp_moments (distinct components and pairs only) == cp_moments_reference (all pairs)."""
+    rng = np.random.default_rng(20 + 7 * E + R)
+    X, Y = smooth_data(rng, 15, D, E)
+    mod = ConvolutionProcessModel(n_latent=R).condition(X, Y, random_params(rng, E, R, D))
+    m, S = 0.3 * rng.standard_normal(D), random_cov(rng, D, scale=0.5)
+    args = (m, S, mod.train_inputs, mod._beta, mod._W, mod.params)
+    scale = np.abs(mod._W).max() * 15 * 1e-12
+    for a, b in zip(cp_moments(*args), cp_moments_reference(*args)):
+        assert np.allclose(a, b, rtol=1e-9, atol=scale)
 
 
 def test_printed_eq_2_50_against_monte_carlo(model):

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from functools import lru_cache
 
 import autograd.numpy as anp
 import numpy as np
@@ -66,7 +67,7 @@ from pilco_agent._validation import as_float_array, check_mean_cov, check_traini
 from pilco_agent.linalg import FactorizationError, cho_solve, robust_cholesky
 from pilco_agent.models.base import DynamicsModel
 
-__all__ = ["ConvolutionProcessModel", "cp_kernel", "cp_prior_cov", "cp_moments",
+__all__ = ["ConvolutionProcessModel", "cp_kernel", "cp_prior_cov", "cp_moments", "cp_moments_reference",
            "cp_neg_log_marginal_likelihood", "PARAM_NAMES"]
 
 #: raw (unconstrained) hyper-parameters, in the order they are packed into a flat vector
@@ -124,8 +125,9 @@ def cp_kernel(X1, X2, params):
     A, w, logdetA = _components(params)
     coef = w * anp.exp(-0.5 * logdetA)                                 # c_ijr
     diff2 = (X1[:, None, :] - X2[None, :, :]) ** 2                     # [N1, N2, D]
-    d2 = anp.einsum("nmd,ijrd->ijrnm", diff2, 1.0 / A)                # [E, E, R, N1, N2]
-    return anp.einsum("ijr,ijrnm->injm", coef, anp.exp(-0.5 * d2))
+    d2 = anp.tensordot(1.0 / A, diff2, axes=([3], [2]))               # [E, E, R, N1, N2]
+    K = anp.sum(coef[..., None, None] * anp.exp(-0.5 * d2), axis=2)    # [E, E, N1, N2]
+    return anp.transpose(K, (0, 2, 1, 3))
 
 
 def cp_prior_cov(params):
@@ -194,13 +196,16 @@ def _diag_embed(v):
     return v[..., :, None] * np.eye(D)
 
 
-def cp_moments(m, S, X, beta, W, params):
+def cp_moments_reference(m, S, X, beta, W, params):
     """Moments of ``g(x)``, ``x ~ N(m [D], S [D, D])``, for a CP conditioned on ``X [N, D]``.
 
     ``beta [E, N]`` is ``(K + Sigma_eps)^-1 vec(Y)`` reshaped, ``W [E, N, E, N]`` is
     ``beta beta^T - (K + Sigma_eps)^-1`` reshaped. Returns ``(M [E], Cov [E, E], C [D, E])``:
     mean and covariance of the latent ``g(x)`` (cross-output terms included) and
     ``C = Cov[x, g(x)]``. Written with ``autograd.numpy``: differentiable w.r.t. ``m``, ``S``.
+
+    The plain version: every ordered pair of the ``E^2 R`` components. :func:`cp_moments` gives
+    the same numbers with only the distinct pairs (tested against this one).
     """
     A, w, logdetA = _components(params)                                # [E,E,R,D], [E,E,R]
     E, _, R, D = A.shape
@@ -210,14 +215,14 @@ def cp_moments(m, S, X, beta, W, params):
     # ---- mean (eqs. 2.42-2.44) and input-output covariance ----
     B = S + _diag_embed(A)                                             # [E, E, R, D, D]
     Binv = _inv_sym(B)
-    Bq = anp.einsum("ijrde,ne->ijrnd", Binv, eta)                     # (A+S)^-1 eta_p
+    Bq = anp.matmul(eta, Binv)                   # rows (A+S)^-1 eta_p (symmetric), [E,E,R,N,D]
     quad = anp.sum(Bq * eta, axis=-1)                                  # [E, E, R, N]
     logdetB = anp.linalg.slogdet(B)[1]                                 # [E, E, R]
     P = (w * anp.exp(-0.5 * logdetB))[..., None] * anp.exp(-0.5 * quad)   # [E, E, R, N]
     Pb = P * beta[None, :, None, :]                                    # P_ilrp beta_lp
     M = anp.sum(Pb, axis=(1, 2, 3))                                    # [E]
-    v = anp.einsum("ilrp,ilrpd->di", Pb, Bq)                          # [D, E]
-    C = anp.dot(S, v)                                                  # [D, E]
+    v = anp.sum(anp.matmul(Pb[..., None, :], Bq)[..., 0, :], axis=(1, 2))   # [E, D]
+    C = anp.dot(S, anp.transpose(v))                                   # [D, E]
 
     # ---- covariance (eqs. 2.46-2.50) ----
     nc = E * E * R
@@ -230,17 +235,103 @@ def cp_moments(m, S, X, beta, W, params):
     logdetR = anp.linalg.slogdet(Mm)[1] + anp.sum(anp.log(Lsum), axis=-1)   # log|R_ab|
     zeta = eta[None, :, :] * invA[:, None, :]                          # A_a^-1 eta_p, [nc, N, D]
     half = -0.5 * anp.sum(eta[None] * zeta, axis=-1)                   # [nc, N]
-    zT = anp.einsum("apd,abde->abpe", zeta, T)                        # [nc, nc, N, D]
-    Tz = anp.einsum("abde,bqe->abqd", T, zeta)                        # [nc, nc, N, D]
+    zT = anp.matmul(zeta[:, None], T)             # zeta_ap^T T_ab, [nc, nc, N, D]
+    Tz = anp.matmul(zeta[None, :], T)             # zeta_bq^T T_ab (T symmetric)
     ea = half[:, None, :] + 0.5 * anp.sum(zT * zeta[:, None], axis=-1)     # [nc, nc, N]
     eb = half[None, :, :] + 0.5 * anp.sum(Tz * zeta[None, :], axis=-1)     # [nc, nc, N]
-    cross = anp.einsum("abpe,bqe->abpq", zT, zeta)                    # [nc, nc, N, N]
+    cross = anp.matmul(zT, anp.swapaxes(zeta, 1, 2)[None])             # [nc, nc, N, N]
     logQ = ea[:, :, :, None] + eb[:, :, None, :] + cross - 0.5 * logdetR[:, :, None, None]
     Q = (coef[:, None] * coef[None, :])[:, :, None, None] * anp.exp(logQ)
     Q = anp.sum(anp.reshape(Q, (E, E, R, E, E, R, N, N)), axis=(2, 5))    # [i, l, j, k, p, q]
     Q = anp.reshape(anp.transpose(Q, (0, 2, 1, 4, 3, 5)), (E * E, E * N * E * N))
     Ups = cp_prior_cov(params)
     Cov = Ups + anp.reshape(anp.dot(Q, anp.reshape(W, (-1,))), (E, E)) - anp.outer(M, M)
+    Cov = 0.5 * (Cov + anp.transpose(Cov))
+    return M, Cov, C
+
+
+@lru_cache(maxsize=None)
+def _component_maps(E: int, R: int):
+    """Index bookkeeping for the distinct components and pairs used by :func:`cp_moments`.
+
+    ``A_ilr = A_lir``, so the distinct components are ``u = (i <= l, r)``; ``full [E, E, R]`` maps
+    every ``(i, l, r)`` to its ``u``. Distinct pairs ``t = (u <= v)`` are ``pu [P], pv [P]``.
+    ``scatter [P E^2, E^2]`` adds the contraction ``T2[t, l, k] = sum_pq W[l,p,k,q] Q_t[p,q]``
+    to every ``Cov[i, j]`` it belongs to: ``(i, l)`` an ordering of ``u``, ``(j, k)`` of ``v``,
+    and for ``u != v`` also the transposed pair (``Q_vu = Q_uv^T``, ``W`` symmetric).
+    """
+    comps = [(i, l, r) for r in range(R) for i in range(E) for l in range(i, E)]
+    index = {c: n for n, c in enumerate(comps)}
+    full = np.empty((E, E, R), dtype=int)
+    for i in range(E):
+        for l in range(E):
+            for r in range(R):
+                full[i, l, r] = index[(min(i, l), max(i, l), r)]
+    orderings = [[(i, l)] if i == l else [(i, l), (l, i)] for (i, l, _) in comps]
+    U = len(comps)
+    pu, pv = np.triu_indices(U)
+    scatter = np.zeros((pu.size * E * E, E * E))
+    for t, (u, v) in enumerate(zip(pu, pv)):
+        for (i, l) in orderings[u]:
+            for (j, k) in orderings[v]:
+                row = t * E * E + l * E + k
+                scatter[row, i * E + j] += 1.0
+                if u != v:
+                    scatter[row, j * E + i] += 1.0
+    comps = np.array(comps)
+    return comps[:, 0], comps[:, 1], comps[:, 2], full, pu, pv, scatter
+
+
+def cp_moments(m, S, X, beta, W, params):
+    """Moments of ``g(x)``, ``x ~ N(m [D], S [D, D])``, for a CP conditioned on ``X [N, D]``.
+
+    ``beta [E, N]`` is ``(K + Sigma_eps)^-1 vec(Y)`` reshaped, ``W [E, N, E, N]`` is
+    ``beta beta^T - (K + Sigma_eps)^-1`` reshaped. Returns ``(M [E], Cov [E, E], C [D, E])``:
+    mean and covariance of the latent ``g(x)`` (cross-output terms included) and
+    ``C = Cov[x, g(x)]``. Written with ``autograd.numpy``: differentiable w.r.t. ``m``, ``S``.
+
+    Only the ``U = E (E + 1) / 2 R`` distinct components and their ``U (U + 1) / 2`` unordered
+    pairs are evaluated (``(E^2 R)^2`` in :func:`cp_moments_reference`).
+    """
+    A, w, logdetA = _components(params)                                # [E,E,R,D], [E,E,R]
+    E, _, R, D = A.shape
+    N = X.shape[0]
+    ci, cl, cr, full, pu, pv, scatter = _component_maps(E, R)
+    Au = A[ci, cl, cr]                                                 # [U, D]
+    wu = w[ci, cl, cr]                                                 # [U]
+    coef = wu * anp.exp(-0.5 * logdetA[ci, cl, cr])                    # c_u
+    eta = X - m                                                        # [N, D]
+
+    # ---- mean (eqs. 2.42-2.44) and input-output covariance ----
+    B = S + _diag_embed(Au)                                            # [U, D, D]
+    Binv = _inv_sym(B)
+    Bq = anp.matmul(eta, Binv)                   # rows (A_u + S)^-1 eta_p (symmetric), [U, N, D]
+    quad = anp.sum(Bq * eta, axis=-1)                                  # [U, N]
+    P = (wu * anp.exp(-0.5 * anp.linalg.slogdet(B)[1]))[:, None] * anp.exp(-0.5 * quad)
+    Pb = P[full] * beta[None, :, None, :]                              # P_ilrp beta_lp
+    M = anp.sum(Pb, axis=(1, 2, 3))                                    # [E]
+    v = anp.sum(anp.matmul(Pb[..., None, :], Bq[full])[..., 0, :], axis=(1, 2))   # [E, D]
+    C = anp.dot(S, anp.transpose(v))                                   # [D, E]
+
+    # ---- covariance (eqs. 2.46-2.50), distinct pairs t = (u <= v) ----
+    invA = 1.0 / Au                                                    # [U, D]
+    Lsum = invA[pu] + invA[pv]                                         # [P, D]
+    Mm = S + _diag_embed(1.0 / Lsum)                                   # S + (A_u^-1 + A_v^-1)^-1
+    T = S - anp.matmul(anp.matmul(S, _inv_sym(Mm)), S)                 # R^-1 S, [P, D, D]
+    logdetR = anp.linalg.slogdet(Mm)[1] + anp.sum(anp.log(Lsum), axis=-1)
+    zeta = eta[None, :, :] * invA[:, None, :]                          # A_u^-1 eta_p, [U, N, D]
+    half = -0.5 * anp.sum(eta[None] * zeta, axis=-1)                   # [U, N]
+    za, zb = zeta[pu], zeta[pv]                                        # [P, N, D]
+    zT = anp.matmul(za, T)
+    ea = half[pu] + 0.5 * anp.sum(zT * za, axis=-1)                    # [P, N]
+    eb = half[pv] + 0.5 * anp.sum(anp.matmul(zb, T) * zb, axis=-1)     # [P, N] (T symmetric)
+    cross = anp.matmul(zT, anp.swapaxes(zb, 1, 2))                     # [P, N, N]
+    logQ = ea[:, :, None] + eb[:, None, :] + cross - 0.5 * logdetR[:, None, None]
+    Q = (coef[pu] * coef[pv])[:, None, None] * anp.exp(logQ)           # [P, N, N]
+    Wt = np.reshape(np.transpose(W, (1, 3, 0, 2)), (N * N, E * E))     # [(p,q), (l,k)]
+    T2 = anp.dot(anp.reshape(Q, (-1, N * N)), Wt)                      # [P, E^2]
+    quad_terms = anp.reshape(anp.dot(anp.reshape(T2, (-1,)), scatter), (E, E))
+    Cov = cp_prior_cov(params) + quad_terms - anp.outer(M, M)
     Cov = 0.5 * (Cov + anp.transpose(Cov))
     return M, Cov, C
 
