@@ -93,13 +93,23 @@ def _sym(S):
     return 0.5 * (S + anp.transpose(S))
 
 
-def propagate(m, S, model, policy, layout: StateLayout, params=None):
-    """One step ``N(m, S) -> N(m', S')``; also returns the control moments ``(mu_u, S_u)``."""
+def propagate(m, S, model, policy, layout: StateLayout, params=None, *, prepared=None,
+              features=None):
+    """One step ``N(m, S) -> N(m', S')``; also returns the control moments ``(mu_u, S_u)``.
+
+    ``prepared`` is ``policy.prepare(params)`` and ``features`` the ``(mz, Sz)`` of
+    ``angle_features(m, S, layout.angle_dims)``, when the caller already has them.
+    """
     D = layout.state_dim
     pi, mi = list(layout.policy_inputs), list(layout.model_inputs)
-    mz, Sz, _ = angle_features(m, S, layout.angle_dims)
+    if prepared is None:
+        prepared = policy.prepare(policy.get_params() if params is None else params)
+    if features is None:
+        mz, Sz, _ = angle_features(m, S, layout.angle_dims)
+    else:
+        mz, Sz = features
     mp, Sp = mz[pi], Sz[pi][:, pi]
-    mu_u, S_u, C_pu = policy.moments(mp, Sp, params)
+    mu_u, S_u, C_pu = policy.moments(mp, Sp, prepared=prepared)
     C_zu = anp.dot(Sz[:, pi], _solve_psd(Sp, C_pu))                       # [F, U]
     mj = anp.concatenate([mz, mu_u])
     Sj = anp.concatenate([anp.concatenate([Sz, C_zu], axis=1),
@@ -115,33 +125,48 @@ def propagate(m, S, model, policy, layout: StateLayout, params=None):
 @dataclass
 class Trajectory:
     """Predicted state distributions ``means [T+1, D]``, ``covs [T+1, D, D]`` (index 0 is the
-    start) and per-step cost moments ``cost_mean [T]``, ``cost_var [T]`` of states 1..T."""
+    start) and per-step cost moments ``cost_mean [T]``, ``cost_var [T]`` of states 1..T, with
+    the control moments ``action_means [T, U]``, ``action_covs [T, U, U]`` of steps 0..T-1."""
 
     means: np.ndarray
     covs: np.ndarray
     cost_mean: np.ndarray
     cost_var: np.ndarray
     action_means: np.ndarray = field(default=None)
-    action_vars: np.ndarray = field(default=None)
+    action_covs: np.ndarray = field(default=None)
 
 
-def _rollout_lists(model, policy, cost, m0, S0, horizon, layout, params):
+def _steps(params, model, policy, cost, m0, S0, horizon, layout):
+    """Yield ``(m_t, S_t, E[c_t], Var[c_t], mu_u, S_u)`` for ``t = 1..horizon``, computing the
+    angle features of each state once for both the cost and the next step."""
+    prepared = policy.prepare(policy.get_params() if params is None else params)
+    share = tuple(cost.angle_dims) == tuple(layout.angle_dims)
     m, S = m0, S0
-    ms, Ss, cm, cv, um, uv = [m0], [S0], [], [], [], []
+    feats = None
     for _ in range(int(horizon)):
-        m, S, mu_u, S_u = propagate(m, S, model, policy, layout, params)
-        c, v = cost.moments(m, S)
-        ms.append(m), Ss.append(S), cm.append(c), cv.append(v), um.append(mu_u), uv.append(S_u)
-    return ms, Ss, cm, cv, um, uv
+        m, S, mu_u, S_u = propagate(m, S, model, policy, layout, prepared=prepared,
+                                    features=feats)
+        if share:
+            mz, Sz, _ = angle_features(m, S, layout.angle_dims)
+            feats = (mz, Sz)
+            c, v = cost.feature_moments(mz, Sz)
+        else:
+            c, v = cost.moments(m, S)
+        yield m, S, c, v, mu_u, S_u
 
 
 def rollout(model, policy, cost, m0, S0, horizon: int, layout: StateLayout,
             params=None) -> Trajectory:
     """Predict ``horizon`` steps from ``x_0 ~ N(m0, S0)`` (numpy values, not differentiated)."""
     m0, S0 = check_mean_cov(m0, S0, layout.state_dim, "initial state")
-    ms, Ss, cm, cv, um, uv = _rollout_lists(model, policy, cost, m0, S0, horizon, layout, params)
-    return Trajectory(np.array(ms), np.array(Ss), np.array(cm, dtype=float),
-                      np.array(cv, dtype=float), np.array(um), np.array(uv))
+    out = list(_steps(params, model, policy, cost, m0, S0, horizon, layout))
+    U = layout.action_dim
+    return Trajectory(np.array([m0] + [o[0] for o in out]),
+                      np.array([S0] + [o[1] for o in out]),
+                      np.array([o[2] for o in out], dtype=float),
+                      np.array([o[3] for o in out], dtype=float),
+                      np.array([o[4] for o in out]).reshape(-1, U),
+                      np.array([o[5] for o in out]).reshape(-1, U, U))
 
 
 def expected_return(params, model, policy, cost, m0, S0, horizon: int, layout: StateLayout,
@@ -155,10 +180,8 @@ def expected_return(params, model, policy, cost, m0, S0, horizon: int, layout: S
     covs = S0 if isinstance(S0, (list, tuple)) else [S0]
     total = 0.0
     for m_start, S_start in zip(starts, covs):
-        m, S = m_start, S_start
-        for t in range(int(horizon)):
-            m, S, _, _ = propagate(m, S, model, policy, layout, params)
-            c, v = cost.moments(m, S)
+        for t, (_, _, c, v, _, _) in enumerate(
+                _steps(params, model, policy, cost, m_start, S_start, horizon, layout)):
             total = total + (discount ** t) * objective(c, v, exploration)
     return total / len(starts)
 

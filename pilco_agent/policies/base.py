@@ -61,7 +61,12 @@ class Policy(ABC):
 
     @abstractmethod
     def _preliminary_moments(self, m, S, params):
-        """Moments of ``pi~(x)``: ``(mu [U], S [U, U], Cov[x, pi~] [P, U])``."""
+        """Moments of ``pi~(x)``: ``(mu [U], S [U, U], Cov[x, pi~] [P, U])``. ``params`` is
+        what :meth:`prepare` returned."""
+
+    def prepare(self, params):
+        """Work that depends on the parameters only, done once per rollout (default: none)."""
+        return params
 
     # -- public -----------------------------------------------------------------------------
     def act(self, x, params=None):
@@ -76,10 +81,12 @@ class Policy(ABC):
         u = self.u_max * np.sin(self._preliminary(X, params))
         return u[0] if single else u
 
-    def moments(self, m, S, params=None):
-        """Moments of the squashed action for ``x ~ N(m [P], S [P, P])``."""
-        params = self._params if params is None else params
-        mu_a, S_a, C_xa = self._preliminary_moments(m, S, params)
+    def moments(self, m, S, params=None, prepared=None):
+        """Moments of the squashed action for ``x ~ N(m [P], S [P, P])``; ``prepared`` (from
+        :meth:`prepare`) saves recomputing parameter-only work at every step of a rollout."""
+        if prepared is None:
+            prepared = self.prepare(self._params if params is None else params)
+        mu_a, S_a, C_xa = self._preliminary_moments(m, S, prepared)
         M, V, _ = squash_sin(mu_a, S_a, self.u_max)
         C_xu = C_xa * sin_gain(mu_a, S_a, self.u_max)[None, :]
         return M, V, C_xu

@@ -69,11 +69,16 @@ class RBFPolicy(Policy):
         k = anp.exp(-0.5 * anp.sum(diff ** 2, axis=-1))              # [U, n, N]
         return anp.transpose(anp.einsum("anj,aj->an", k, beta))
 
-    def _preliminary_moments(self, m, S, params):
-        from pilco_agent.models.gp import se_moments
-
+    def prepare(self, params):
+        """``(Z, beta, ell)``: the basis weights are solved once per rollout."""
         Z, y, log_ell = self.unpack(params)
         beta, ell = self._beta(Z, y, log_ell)
+        return Z, beta, ell
+
+    def _preliminary_moments(self, m, S, prepared):
+        from pilco_agent.models.gp import se_moments
+
+        Z, beta, ell = prepared
         M, V, C = se_moments(m, S, Z, beta, ell, anp.ones(self.action_dim), iK=None)
         V = V + 1e-8 * anp.eye(self.action_dim)
         return M, V, C
