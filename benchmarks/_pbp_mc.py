@@ -2,7 +2,8 @@
 
 Independent of the model's propagation code: it reads the posterior through the public
 ``PBPModel.layer_moments()`` / ``normalisation`` and runs a plain ReLU network with the
-reference's ``1/sqrt(V_{l-1}+1)`` scaling.
+reference's ``1/sqrt(V_{l-1}+1)`` scaling, one independent weight draw per sample (drawn by
+the exact local reparameterisation of each layer's pre-activations).
 """
 from __future__ import annotations
 
@@ -25,9 +26,13 @@ def mc_moments(model, m, S, n_samples=100_000, rng=None, chunk=4000):
         x = m + rng.standard_normal((k, D)) @ L.T
         z = np.broadcast_to(((x - xm) / xs)[:, None, :], (k, E, D))
         for li, (M, V) in enumerate(layers):
-            W = M[None] + np.sqrt(V)[None] * rng.standard_normal((k,) + M.shape)
+            # local reparameterisation, exact in distribution: within one sampled network the
+            # units of a layer have independent weights, so given z the pre-activations are
+            # independent N(M z, V z^2) -- sampling them equals sampling the weights.
             z1 = np.concatenate([z, np.ones((k, E, 1))], axis=2)
-            a = np.einsum("keij,kej->kei", W, z1) / np.sqrt(M.shape[2])
+            mean_a = np.einsum("eij,kej->kei", M, z1)
+            var_a = np.einsum("eij,kej->kei", V, z1 * z1)
+            a = (mean_a + np.sqrt(var_a) * rng.standard_normal(mean_a.shape)) / np.sqrt(M.shape[2])
             z = a if li == len(layers) - 1 else np.maximum(a, 0.0)
         xs_all.append(x)
         fs_all.append(z[:, :, 0] * ys + ym)

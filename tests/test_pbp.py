@@ -1,0 +1,339 @@
+"""PBPModel: training faithful to the reference, moment propagation against Monte Carlo.
+
+Oracles: central finite differences of log Z (the closed-form backward pass), Monte Carlo over
+weights drawn from q (and inputs from N(m, S)) with a plain ReLU network written here, the PBP
+paper's toy problem and its Boston-housing figures, autograd vs finite differences.
+"""
+from __future__ import annotations
+
+import importlib.resources
+import math
+import sys
+from pathlib import Path
+
+import autograd
+import autograd.numpy as anp
+import numpy as np
+import pytest
+from scipy.special import ndtr
+
+from pilco_agent.models.base import DynamicsModel, NotFittedError
+from pilco_agent.models.pbp import PBPModel, _ADFTrainer, _Net
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from _pbp_mc import mc_moments  # noqa: E402
+
+
+def _dynamics_data(n=300, seed=0):
+    """A smooth 4-input, 2-output map like the pendulum's state differences."""
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, 4))
+    Y = np.stack([np.sin(1.5 * X[:, 0]) + 0.5 * X[:, 1] * X[:, 3],
+                  np.cos(X[:, 2]) * X[:, 3] + 0.3 * X[:, 0]], 1)
+    return X, Y + 0.05 * rng.standard_normal((n, 2))
+
+
+@pytest.fixture(scope="module")
+def trained_2x50():
+    X, Y = _dynamics_data()
+    return PBPModel(hidden=(50, 50), epochs=40, seed=0).fit(X, Y), X
+
+
+@pytest.fixture(scope="module")
+def trained_1x30():
+    X, Y = _dynamics_data(200, seed=1)
+    return PBPModel(hidden=(30,), epochs=20, seed=1).fit(X, Y), X
+
+
+# ----------------------------------------------------------------------------- training
+def test_closed_form_backward_matches_finite_differences():
+    """The per-point gradients of log Z w.r.t. every weight mean and variance."""
+    rng = np.random.default_rng(0)
+    net = _Net((3, 4, 5, 1), 2)
+    net.initialise(rng)
+    net.V[...] = rng.uniform(0.1, 1.5, net.V.shape)
+    x1 = np.append(rng.standard_normal(3), 1.0)
+    y = rng.standard_normal(2)
+    a_g, b_g = net.a_gam.copy(), net.b_gam.copy()
+
+    def log_z(M, V, e):  # independent forward pass: exact rectified-Gaussian moments
+        m, v = x1.copy(), np.zeros(4)
+        for l, (A, B) in enumerate(zip(net.views(M), net.views(V))):
+            A, B = A[e], B[e]
+            n = A.shape[1]
+            ma, va = A @ m / math.sqrt(n), ((A * A) @ v + B @ (m * m + v)) / n
+            if l == 2:
+                break
+            s = np.sqrt(va)
+            al = ma / s
+            P, ph = ndtr(al), np.exp(-al ** 2 / 2) / math.sqrt(2 * math.pi)
+            mb = ma * P + s * ph
+            m = np.append(mb, 1.0)
+            v = np.append((ma ** 2 + va) * P + ma * s * ph - mb ** 2, 0.0)
+        vf = va[0] + b_g[e] / (a_g[e] - 1)
+        return -0.5 * np.log(vf) - 0.5 * (y[e] - ma[0]) ** 2 / vf
+
+    M0, V0 = net.M.copy(), net.V.copy()
+    tr = _ADFTrainer(net)
+    tr.step(x1, y)
+    h = 1e-6
+    for k in range(net.M.size):
+        layer = np.searchsorted(net.starts, k, side="right") - 1
+        e = (k - net.starts[layer]) // net.counts[layer]
+        dM, dV = np.zeros_like(M0), np.zeros_like(V0)
+        dM[k] = dV[k] = h
+        fd_m = (log_z(M0 + dM, V0, e) - log_z(M0 - dM, V0, e)) / (2 * h)
+        fd_v = (log_z(M0, V0 + dV, e) - log_z(M0, V0 - dV, e)) / (2 * h)
+        assert tr.gM[k] == pytest.approx(fd_m, abs=1e-8)
+        assert tr.gV[k] == pytest.approx(fd_v, abs=1e-8)
+    # the ADF update itself (no update was invalid here)
+    assert tr.reverted == 0
+    np.testing.assert_allclose(net.M, M0 + V0 * tr.gM, rtol=1e-12)
+    np.testing.assert_allclose(net.V, V0 - V0 ** 2 * (tr.gM ** 2 - 2 * tr.gV), rtol=1e-12)
+
+
+def test_invalid_updates_are_reverted_per_weight():
+    rng = np.random.default_rng(3)
+    net = _Net((2, 3, 1), 1)
+    net.initialise(rng)
+    tr = _ADFTrainer(net)
+    M0, V0 = net.M.copy(), net.V.copy()
+    tr.step(np.array([0.3, -0.2, 1.0]), np.array([1e4]))   # a wild target: huge gradients
+    bad = tr.reverted
+    assert bad > 0
+    np.testing.assert_array_equal(net.M[net.V == V0], M0[net.V == V0])
+    assert np.all(net.V > 0) and np.all(np.isfinite(net.M))
+
+
+def test_prior_sweep_blocks_close_to_reference_schedule():
+    """prior_block=1 is the reference's weight-by-weight EP sweep; the vectorised default
+    must change the posterior less than a different shuffle seed does."""
+    X, Y = _dynamics_data(300, seed=2)
+    ref = PBPModel(hidden=(40,), epochs=10, seed=0, prior_block=1).fit(X, Y)
+    vec = PBPModel(hidden=(40,), epochs=10, seed=0).fit(X, Y)
+    other = PBPModel(hidden=(40,), epochs=10, seed=1, prior_block=1).fit(X, Y)
+    Xt = _dynamics_data(50, seed=3)[0]
+    m1, v1 = ref.predict(Xt)
+    m2, v2 = vec.predict(Xt)
+    m3, v3 = other.predict(Xt)
+    assert np.median(np.abs(m1 - m2)) < 0.7 * np.median(np.abs(m1 - m3))
+    assert np.median(np.abs(np.log(v2 / v1))) < 0.7 * np.median(np.abs(np.log(v3 / v1)))
+    np.testing.assert_allclose(vec.fit_info["lambda_mean"], ref.fit_info["lambda_mean"],
+                               rtol=0.4)
+
+
+def test_toy_cubic_of_the_paper():
+    """20 points, y = x^3 + N(0, 9) on [-4, 4], one hidden layer of 100 units, 40 epochs."""
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-4, 4, (20, 1))
+    Y = X ** 3 + 3.0 * rng.standard_normal((20, 1))
+    model = PBPModel(hidden=(100,), epochs=40, seed=0).fit(X, Y)
+    inside = np.linspace(-3.5, 3.5, 29)[:, None]
+    mean, var = model.predict(inside, include_noise=True)
+    sd = np.sqrt(var[:, 0])
+    truth = inside[:, 0] ** 3
+    assert np.all(np.abs(mean[:, 0] - truth) < 1.96 * sd)           # 95% band covers it
+    rmse = np.sqrt(np.mean((mean[:, 0] - truth) ** 2))
+    assert rmse < 0.25 * truth.std()                                  # the mean tracks it
+    _, v_lat = model.predict(np.array([[-7.0], [0.0], [7.0]]))
+    assert v_lat[0, 0] > 4 * v_lat[1, 0] and v_lat[2, 0] > 4 * v_lat[1, 0]   # widens outside
+    assert model.fit_info["reverted_updates"] == 0
+
+
+def _boston():
+    boston = pytest.importorskip("boston", reason="the 'boston' package ships the UCI data")
+    path = importlib.resources.files(boston) / "resources" / "boston_house_prices.csv"
+    data = np.loadtxt(str(path), delimiter=",", skiprows=1)
+    return data[:, :-1], data[:, -1:]
+
+
+def test_boston_split0_in_the_papers_range():
+    """Split 0 of the paper's protocol (seed 1, 90/10), 13-50-1, 40 epochs.  The paper: RMSE
+    3.01 +- 0.18, LL -2.57 +- 0.09 (mean +- s.e. over 20 splits, i.e. a split-to-split sd of
+    about 0.8 and 0.4); one split must land within two such sds."""
+    X, Y = _boston()
+    n = len(X)
+    perm = np.random.RandomState(1).choice(range(n), n, replace=False)
+    tr, te = perm[:int(round(0.9 * n))], perm[int(round(0.9 * n)):]
+    model = PBPModel(hidden=(50,), epochs=40, seed=0).fit(X[tr], Y[tr])
+    mean, var = model.predict(X[te], include_noise=True)
+    rmse = float(np.sqrt(np.mean((mean - Y[te]) ** 2)))
+    ll = float(np.mean(-0.5 * np.log(2 * np.pi * var) - 0.5 * (Y[te] - mean) ** 2 / var))
+    assert 1.4 < rmse < 4.6, rmse
+    assert -3.4 < ll < -1.8, ll
+
+
+# ----------------------------------------------------------------------------- predictions
+def test_deterministic_inputs_match_mc_over_weights(trained_1x30):
+    """One hidden layer, point input: PBP's moments are exact under q."""
+    model, X = trained_1x30
+    n = 100_000
+    mean, var = model.predict(X[:3])
+    for i in range(3):
+        mc = mc_moments(model, X[i], np.zeros((4, 4)), n, np.random.default_rng(i))
+        np.testing.assert_array_less(np.abs(mean[i] - mc[0]), 5 * mc[3])
+        np.testing.assert_array_less(np.abs(var[i] - np.diag(mc[1])), 5 * mc[4])
+        # predict_moments with S = 0 agrees with predict, in both propagations
+        for prop in ("full", "diagonal"):
+            model.propagation = prop
+            M, S, C = model.predict_moments(X[i], np.zeros((4, 4)))
+            np.testing.assert_allclose(M, mean[i], rtol=1e-10)
+            np.testing.assert_allclose(np.diag(S), var[i], rtol=1e-10)
+            np.testing.assert_allclose(C, 0.0, atol=1e-14)
+        model.propagation = "full"
+
+
+@pytest.mark.parametrize("sd", [0.1, 0.3])
+def test_gaussian_inputs_against_mc(trained_2x50, sd):
+    """Trained 4-50-50-2 network, x ~ N(x_i, (sd * std_x)^2 I): the covariance-aware
+    propagation's variances within 15% of MC, means within MC error (plus 2% of the output
+    sd, since beyond the deterministic one-layer case the Gaussian assumption is not exact),
+    cross-output covariance and C against MC; the thesis' diagonal propagation falls short."""
+    model, X = trained_2x50
+    xs = model.normalisation[1]
+    S = np.diag((sd * xs) ** 2)
+    n = 100_000
+    for i in (0, 3):
+        mean, cov, C, se_m, se_v = mc_moments(model, X[i], S, n, np.random.default_rng(10 + i))
+        sd_f = np.sqrt(np.diag(cov))
+        model.propagation = "full"
+        M, So, Co = model.predict_moments(X[i], S)
+        ratio = np.diag(So) / np.diag(cov)
+        assert np.all(np.abs(ratio - 1) < 0.15), ratio
+        np.testing.assert_array_less(np.abs(M - mean), 5 * se_m + 0.02 * sd_f)
+        off = So[0, 1] - cov[0, 1]
+        assert abs(off) < 0.15 * np.sqrt(cov[0, 0] * cov[1, 1])
+        se_C = np.sqrt(np.outer(np.diag(S), np.diag(cov)) / n)
+        assert np.all(np.abs(Co - C) < 5 * se_C + 0.1 * np.abs(C).max())
+        model.propagation = "diagonal"
+        Md, Sd, _ = model.predict_moments(X[i], S)
+        assert np.all(np.diag(Sd) / np.diag(cov) < 0.7)      # the factorised pass under-estimates
+        assert Sd[0, 1] == 0.0
+        model.propagation = "full"
+
+
+def test_predict_moments_gradients_match_finite_differences():
+    X, Y = _dynamics_data(80, seed=4)
+    X = X[:, :3]
+    rng = np.random.default_rng(5)
+    for prop, cc in (("full", "stein"), ("diagonal", "stein"), ("diagonal", "eq268")):
+        model = PBPModel(hidden=(8, 6), epochs=3, seed=0, propagation=prop, cross_cov=cc)
+        model.fit(X, Y)
+        wM, wS, wC = rng.standard_normal(2), rng.standard_normal((2, 2)), rng.standard_normal((3, 2))
+        A = rng.standard_normal((3, 3))
+        m0, S0 = X[5] + 0.1, 0.2 * A @ A.T + 0.05 * np.eye(3)
+
+        def f(m, S):
+            M, So, C = model.predict_moments(m, S)
+            return anp.sum(wM * M) + anp.sum(wS * So) + anp.sum(wC * C)
+
+        gm = autograd.grad(f, 0)(m0, S0)
+        gS = autograd.grad(f, 1)(m0, S0)
+        assert np.all(np.isfinite(gm)) and np.all(np.isfinite(gS))
+        h = 1e-5
+        for j in range(3):
+            d = np.zeros(3)
+            d[j] = h
+            assert gm[j] == pytest.approx((f(m0 + d, S0) - f(m0 - d, S0)) / (2 * h),
+                                          rel=1e-5, abs=1e-8)
+        for j in range(3):
+            for k in range(j, 3):
+                E = np.zeros((3, 3))
+                E[j, k] = E[k, j] = h
+                fd = (f(m0, S0 + E) - f(m0, S0 - E)) / (2 * h)
+                an = gS[j, k] + gS[k, j] if j != k else gS[j, j]
+                assert an == pytest.approx(fd, rel=1e-5, abs=1e-8)
+
+
+def test_gradient_at_zero_input_covariance_is_finite(trained_1x30):
+    model, X = trained_1x30
+    g = autograd.grad(lambda S: anp.sum(model.predict_moments(X[0], S)[1]))(np.zeros((4, 4)))
+    assert np.all(np.isfinite(g))
+
+
+# ----------------------------------------------------------------------------- numerics
+def test_long_training_on_badly_scaled_data_has_no_nan():
+    rng = np.random.default_rng(7)
+    X = rng.standard_normal((60, 3)) * np.array([1e6, 1e-6, 1.0]) + np.array([5e6, 0.0, -3e3])
+    Y = np.stack([1e4 * np.tanh(X[:, 0] / 1e6) + 1e2 * rng.standard_normal(60),
+                  1e-5 * X[:, 2] ** 2], 1)
+    model = PBPModel(hidden=(20, 20), epochs=150, seed=0).fit(X, Y)
+    mean, var = model.predict(X)
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(var)) and np.all(var > 0)
+    M, S, C = model.predict_moments(X[0], np.diag((0.3 * X.std(0)) ** 2))
+    assert np.all(np.isfinite(M)) and np.all(np.isfinite(S)) and np.all(np.isfinite(C))
+    assert all(np.isfinite(v) and v > 0 for v in model.fit_info["noise_variance"])
+
+
+def test_constant_target_and_duplicate_inputs():
+    rng = np.random.default_rng(8)
+    X = np.repeat(rng.standard_normal((10, 2)), 5, axis=0)          # every input five times
+    Y = np.stack([np.full(50, 3.0), X[:, 0] + 0.1 * rng.standard_normal(50)], 1)
+    model = PBPModel(hidden=(10,), epochs=30, seed=0).fit(X, Y)
+    mean, var = model.predict(X[:5])
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(var))
+    np.testing.assert_allclose(mean[:, 0], 3.0, atol=1e-3)          # std 0 -> 1: y' = 3 + ~0
+    X2 = np.column_stack([X, np.ones(50)])                            # constant input column
+    PBPModel(hidden=(5,), epochs=3, seed=0).fit(X2, Y).predict(X2)
+
+
+def test_bad_inputs_raise_clear_errors(trained_1x30):
+    model, X = trained_1x30
+    with pytest.raises(NotFittedError):
+        PBPModel(hidden=(3,), epochs=1).predict(X)
+    with pytest.raises(ValueError, match="X"):
+        model.predict(X[:, :3])
+    with pytest.raises(ValueError, match="NaN"):
+        model.predict(np.full((1, 4), np.nan))
+    with pytest.raises(ValueError, match="covariance"):
+        model.predict_moments(X[0], -np.eye(4))
+    with pytest.raises(ValueError, match="shape"):
+        model.predict_moments(X[0], np.eye(3))
+    with pytest.raises(ValueError, match="rows"):
+        PBPModel(hidden=(3,), epochs=1).fit(X, X[:-1, :2])
+    with pytest.raises(ValueError, match="NaN"):
+        PBPModel(hidden=(3,), epochs=1).fit(np.full((4, 2), np.nan), np.zeros((4, 1)))
+    with pytest.raises(TypeError, match="rng"):
+        PBPModel(hidden=(3,), epochs=1).fit(X, X[:, :1], rng=3)
+    for kwargs, word in (({"hidden": ()}, "hidden"), ({"epochs": 0}, "epochs"),
+                         ({"propagation": "exact"}, "propagation"),
+                         ({"cross_cov": "eq268"}, "eq268"), ({"cov_order": 0}, "cov_order"),
+                         ({"prior_block": 0}, "prior_block")):
+        with pytest.raises(ValueError, match=word):
+            PBPModel(**kwargs)
+
+
+# ----------------------------------------------------------------------------- interface
+def test_interface_persistence_and_fit_info(trained_1x30):
+    model, X = trained_1x30
+    assert isinstance(model, DynamicsModel) and model.name == "pbp"
+    assert (model.input_dim, model.output_dim) == (4, 2)
+    for key in ("epochs", "reverted_updates", "seconds", "noise_variance"):
+        assert key in model.fit_info
+    import json
+    config = json.loads(json.dumps(model.get_config()))
+    arrays = model.get_arrays()
+    assert all(isinstance(a, np.ndarray) and a.dtype.kind in "fiu" for a in arrays.values())
+    clone = PBPModel.from_saved(config, arrays)
+    np.testing.assert_array_equal(clone.predict(X[:7], include_noise=True)[1],
+                                  model.predict(X[:7], include_noise=True)[1])
+    S = 0.1 * np.eye(4)
+    for a, b in zip(clone.predict_moments(X[0], S), model.predict_moments(X[0], S)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError):
+        PBPModel.from_saved(dict(config, hidden=[31]), arrays)
+
+
+def test_seed_determinism_and_warm_start():
+    X, Y = _dynamics_data(40, seed=9)
+    a = PBPModel(hidden=(6,), epochs=3, seed=4).fit(X, Y)
+    b = PBPModel(hidden=(6,), epochs=3, seed=4).fit(X, Y)
+    np.testing.assert_array_equal(a.predict(X)[0], b.predict(X)[0])
+    w = PBPModel(hidden=(6,), epochs=3, seed=4, warm_start=True).fit(X, Y)
+    v_first = w.predict(X)[1]
+    w.fit(X, Y)
+    assert w.fit_info["warm_started"]
+    assert np.median(w.predict(X)[1]) < np.median(v_first)     # more passes, tighter posterior
+    c = PBPModel(hidden=(6,), epochs=3, seed=4).fit(X, Y).fit(X, Y)
+    assert not c.fit_info["warm_started"]
+    np.testing.assert_array_equal(c.predict(X)[0], a.predict(X)[0])
