@@ -106,47 +106,69 @@ def run(args):
     print(f"{'N':>4} {'variant':>9} {'value':>9} {'value+grad':>11} {'value ratio':>12} "
           f"{'grad ratio':>11}")
     for N in (300, 400):
-        X = rng.normal(size=(N, D))
-        Y = np.stack([np.sin(X[:, 0]) + X[:, 3], np.cos(X[:, 1]) * X[:, 2]], 1)
-        ell = np.exp(0.2 * rng.normal(size=(E, D)))
-        sf2 = np.array([1.0, 0.5])
-        sn2 = np.array([1e-2, 5e-3])
-        model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
-        m = 0.1 * rng.normal(size=D)
-        A = rng.normal(size=(D, D))
-        S = 0.1 * A @ A.T
-        w = [rng.normal(size=E), rng.normal(size=(E, E)), rng.normal(size=(D, E))]
+        bench_size(N, rng, args)
 
-        def scalar(out):
-            return anp.sum(w[0] * out[0]) + anp.sum(w[1] * out[1]) + anp.sum(w[2] * out[2])
 
-        variants = {
-            "fast": lambda mm, SS: model.predict_moments(mm, SS),
-            "autograd": lambda mm, SS: se_moments_reference(mm, SS, model.X, model.beta,
-                                                            model.lengthscales,
-                                                            model.signal_variance, model.iK),
-            "naive": lambda mm, SS: naive_moments(mm, SS, X, Y, ell, sf2, sn2),
-        }
-        # the three agree
-        ref = variants["naive"](m, S)
-        for name, f in variants.items():
-            for a, b in zip(f(m, S), ref):
-                assert np.allclose(a, b, rtol=1e-8, atol=1e-10), name
-        times = {}
-        for name, f in variants.items():
-            vg = autograd.value_and_grad(lambda mm, SS, f=f: scalar(f(mm, SS)), (0, 1))
-            times[name] = (median_time(lambda: f(m, S), args.repeats),
-                           median_time(lambda: vg(m, S), args.repeats))
-        base = times["naive"]
-        for name, (tv, tg) in times.items():
-            print(f"{N:>4} {name:>9} {1e3 * tv:9.2f} {1e3 * tg:11.2f} {base[0] / tv:11.1f}x "
-                  f"{base[1] / tg:10.1f}x")
-        # the raw primitive without validation (what a rollout pays per step)
-        vg_raw = autograd.value_and_grad(
-            lambda mm, SS: scalar(se_moments(mm, SS, model.X, model.beta, model.lengthscales,
-                                             model.signal_variance, model.iK)), (0, 1))
-        t_raw = median_time(lambda: vg_raw(m, S), args.repeats)
-        print(f"{N:>4} {'raw prim':>9} {'':>9} {1e3 * t_raw:11.2f}   (se_moments, no input check)")
+def bench_size(N, rng, args):
+    D, E = 4, 2
+    X = rng.normal(size=(N, D))
+    Y = np.stack([np.sin(X[:, 0]) + X[:, 3], np.cos(X[:, 1]) * X[:, 2]], 1)
+    ell = np.exp(0.2 * rng.normal(size=(E, D)))
+    sf2 = np.array([1.0, 0.5])
+    sn2 = np.array([1e-2, 5e-3])
+    model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
+    m = 0.1 * rng.normal(size=D)
+    A = rng.normal(size=(D, D))
+    S = 0.1 * A @ A.T
+    w = [rng.normal(size=E), rng.normal(size=(E, E)), rng.normal(size=(D, E))]
+
+    def scalar(out):
+        return anp.sum(w[0] * out[0]) + anp.sum(w[1] * out[1]) + anp.sum(w[2] * out[2])
+
+    variants = {
+        "fast": lambda mm, SS: model.predict_moments(mm, SS),
+        "autograd": lambda mm, SS: se_moments_reference(mm, SS, model.X, model.beta,
+                                                        model.lengthscales,
+                                                        model.signal_variance, model.iK),
+        "naive": lambda mm, SS: naive_moments(mm, SS, X, Y, ell, sf2, sn2),
+    }
+    # the three agree
+    ref = variants["naive"](m, S)
+    for name, f in variants.items():
+        for a, b in zip(f(m, S), ref):
+            assert np.allclose(a, b, rtol=1e-8, atol=1e-10), name
+    times = {}
+    for name, f in variants.items():
+        vg = autograd.value_and_grad(lambda mm, SS, f=f: scalar(f(mm, SS)), (0, 1))
+        times[name] = (median_time(lambda f=f: f(m, S), args.repeats),
+                       median_time(lambda vg=vg: vg(m, S), args.repeats))
+    base = times["naive"]
+    for name, (tv, tg) in times.items():
+        print(f"{N:>4} {name:>9} {1e3 * tv:9.2f} {1e3 * tg:11.2f} {base[0] / tv:11.1f}x "
+              f"{base[1] / tg:10.1f}x")
+    # the raw primitive without validation (what a rollout pays per step)
+    vg_raw = autograd.value_and_grad(
+        lambda mm, SS: scalar(se_moments(mm, SS, model.X, model.beta, model.lengthscales,
+                                         model.signal_variance, model.iK)), (0, 1))
+    t_raw = median_time(lambda: vg_raw(m, S), args.repeats)
+    print(f"{N:>4} {'raw prim':>9} {'':>9} {1e3 * t_raw:11.2f}   (se_moments, no input check)")
+    # 40 chained steps (model only, the state is the whole model input): value + gradient
+    # of the summed trace of the covariances w.r.t. the initial mean
+    def chain(m0, f):
+        mm, SS, total = m0, 0.01 * np.eye(D), 0.0
+        for _ in range(40):
+            M, V, C = f(mm, SS)
+            mm = mm + anp.concatenate([M, anp.zeros(D - E)])
+            CC = anp.concatenate([C, anp.zeros((D, D - E))], axis=1)
+            VV = anp.concatenate([anp.concatenate([V, anp.zeros((E, D - E))], axis=1),
+                                  anp.zeros((D - E, D))], axis=0)
+            SS = SS + VV + CC + anp.transpose(CC)
+            total = total + anp.trace(SS)
+        return total
+    for name in ("fast", "autograd"):
+        vg = autograd.value_and_grad(lambda m0, f=variants[name]: chain(m0, f))
+        t40 = median_time(lambda vg=vg: vg(m), max(3, args.repeats // 5))
+        print(f"{N:>4} {name:>9} 40 chained steps, value+grad: {1e3 * t40:8.1f} ms")
 
 
 if __name__ == "__main__":

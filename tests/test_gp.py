@@ -148,7 +148,7 @@ def test_monte_carlo_check_rejects_the_printed_typos():
     model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
     m = X.mean(0)
     S = covariances(rng, X.shape[1], ell)["broad"]
-    M, V, C = model.predict_moments(m, S)
+    M, V, _ = model.predict_moments(m, S)
     x = sample_gaussian(np.random.default_rng(6), m, S, N_MC)
     mu, var = posterior(x, X, Y, ell, sf2, sn2)
     _, (Vh, sV), _ = mc_moments(x, m, mu, var)
@@ -305,8 +305,9 @@ def test_custom_vjp_matches_autograd_reference(with_iK):
         for fast, ref in zip(se_moments(*args), se_moments_reference(*args)):
             np.testing.assert_allclose(fast, ref, rtol=1e-10, atol=1e-12)
         argnums = tuple(range(7 if with_iK else 6))
-        g_fast = autograd.grad(lambda *a: _scalar(se_moments(*a), w), argnums)(*args)
-        g_ref = autograd.grad(lambda *a: _scalar(se_moments_reference(*a), w), argnums)(*args)
+        g_fast = autograd.grad(lambda *a, w=w: _scalar(se_moments(*a), w), argnums)(*args)
+        g_ref = autograd.grad(lambda *a, w=w: _scalar(se_moments_reference(*a), w),
+                              argnums)(*args)
         for k, (a, b) in enumerate(zip(g_fast, g_ref)):
             assert _rel_err(a, b) < 1e-9, f"argnum {k}"
 

@@ -35,7 +35,7 @@ dimension) is fine. Only the ``E (E + 1) / 2`` pairs ``a <= b`` are computed (``
 from __future__ import annotations
 
 import time
-from functools import lru_cache
+from functools import cache
 
 import autograd.numpy as anp
 import numpy as np
@@ -47,10 +47,10 @@ from pilco_agent import _validation
 from pilco_agent.linalg import FactorizationError, robust_cholesky
 from pilco_agent.models.base import DynamicsModel
 
-__all__ = ["se_moments", "se_moments_reference", "GPModel"]
+__all__ = ["GPModel", "se_moments", "se_moments_reference"]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _pairs(E: int):
     """Upper-triangle output pairs: ``(ia [P], ib [P], is_diag [P] bool, diag_pos [E], map)``.
 
@@ -78,7 +78,7 @@ def se_moments_reference(m, S, X, beta, lengthscales, signal_variance, iK=None):
     formulas and as the oracle for the custom VJP of :func:`se_moments`.
     """
     E, D = anp.shape(lengthscales)
-    ia, ib, is_diag, diag_pos, scatter = _pairs(E)
+    ia, ib, _, diag_pos, scatter = _pairs(E)
     eye = np.eye(D)
     S = 0.5 * (S + anp.transpose(S))
     inp = X - m                                                  # [N, D]
@@ -128,7 +128,7 @@ def _forward(m, S, X, beta, ell, sf2, iK, keep=False):
     """Numpy forward pass; returns ``(M, V, C, cache)`` (``cache`` only with ``keep``)."""
     E, D = ell.shape
     N = X.shape[0]
-    ia, ib, is_diag, diag_pos, scatter = _pairs(E)
+    ia, ib, _, diag_pos, scatter = _pairs(E)
     eye = np.eye(D)
     S = 0.5 * (S + S.T)
     inp = X - m
@@ -173,8 +173,9 @@ def _forward(m, S, X, beta, ell, sf2, iK, keep=False):
     V = (scatter @ vals).reshape(E, E)
     if not keep:
         return M, V, C, None
-    cache = dict(S=S, inp=inp, iL=iL, Psi=Psi, inpPsi=inpPsi, q=q, bq=bq, r=r, y=y,
-                 dab=dab, dd=dd, A=A, Pm=Pm, U=U, UaP=UaP, UbP=UbP, Q=Q, Qbb=Qbb, iKQ=iKQ, M=M)
+    cache = {"S": S, "inp": inp, "iL": iL, "Psi": Psi, "inpPsi": inpPsi, "q": q, "bq": bq,
+             "r": r, "y": y, "dab": dab, "dd": dd, "A": A, "Pm": Pm, "U": U, "UaP": UaP,
+             "UbP": UbP, "Q": Q, "Qbb": Qbb, "iKQ": iKQ, "M": M}
     return M, V, C, cache
 
 
@@ -426,8 +427,9 @@ class GPModel(DynamicsModel):
       precomputed; :meth:`predict_moments` does no factorisation.
 
     ``fit_info``: ``nlml`` (per output, without penalty), ``objective`` (with penalty),
-    ``objective_per_run`` (per output, per run), ``restarts``, ``jitter_escalations``,
-    ``seconds``, ``optimizer_messages``.
+    ``objective_per_run`` (per output, per run; ``None`` for a run whose kernel matrix could
+    not be factorised), ``restarts``, ``jitter_escalations`` (of the final factorisations),
+    ``jitter_escalations_during_fit``, ``seconds``, ``optimizer_messages``.
     """
 
     name = "gp"
@@ -520,7 +522,7 @@ class GPModel(DynamicsModel):
     # ---- construction -----------------------------------------------------------------------
     def _set_state(self, X, Y, ell, sf2, sn2):
         """Store hyper-parameters and precompute the factorisations; returns jitter escalations."""
-        N, D = X.shape
+        N = X.shape[0]
         E = Y.shape[1]
         Ls = np.empty((E, N, N))
         iK = np.empty((E, N, N))
@@ -559,7 +561,7 @@ class GPModel(DynamicsModel):
 
     @classmethod
     def from_hyperparameters(cls, X, Y, lengthscales, signal_variance, noise_variance,
-                             **kwargs) -> "GPModel":
+                             **kwargs) -> GPModel:
         """A fitted model from given hyper-parameters, without training.
 
         ``X [N, D]``, ``Y [N, E]``, ``lengthscales [E, D]``, ``signal_variance [E]``,
@@ -583,7 +585,7 @@ class GPModel(DynamicsModel):
         s = float(np.mean(y ** 2))
         return s if s > 0 else 1.0
 
-    def fit(self, X, Y, rng: np.random.Generator | None = None) -> "GPModel":
+    def fit(self, X, Y, rng: np.random.Generator | None = None) -> GPModel:
         """Learn the hyper-parameters of one GP per column of ``Y [N, E]`` on ``X [N, D]``.
 
         ``rng`` draws the restart perturbations (default: ``np.random.default_rng(seed)``).
@@ -594,7 +596,7 @@ class GPModel(DynamicsModel):
         elif not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy Generator or None, got {type(rng).__name__}")
         t0 = time.perf_counter()
-        N, D = X.shape
+        D = X.shape[1]
         E = Y.shape[1]
         std_x = X.std(axis=0)
         std_x = np.where(std_x > 0, std_x, 1.0)
@@ -616,7 +618,7 @@ class GPModel(DynamicsModel):
                                                     0.5 * np.log(scale) + 15.0]])
             counter = {"jitter": 0}
 
-            def obj(theta):
+            def obj(theta, y=y, floor=floor, counter=counter):
                 v, g, n = _nlml_and_grad(theta, X, y, D2raw, floor)
                 counter["jitter"] += n
                 if self.snr_penalty:
@@ -635,7 +637,7 @@ class GPModel(DynamicsModel):
                                                   bounds=list(zip(lo, hi)),
                                                   options={"maxiter": self.max_iter})
                 except FactorizationError as exc:        # a restart that cannot be factorised
-                    runs.append(float("inf"))
+                    runs.append(None)
                     messages.append(f"output {a} run {r}: {exc}")
                     continue
                 f0, _ = obj(start)
@@ -703,7 +705,7 @@ class GPModel(DynamicsModel):
                 "signal_variance": self._sf2.copy(), "noise_variance": self._sn2.copy()}
 
     @classmethod
-    def from_saved(cls, config: dict, arrays: dict) -> "GPModel":
+    def from_saved(cls, config: dict, arrays: dict) -> GPModel:
         missing = {"X", "Y", "lengthscales", "signal_variance", "noise_variance"} - set(arrays)
         if missing:
             raise ValueError(f"arrays is missing {sorted(missing)}")
