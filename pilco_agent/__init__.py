@@ -4,4 +4,7 @@ Importing the package registers the Gymnasium environments (``pilco/PendulumODE-
 """
 __version__ = "0.1.0"
 
-from pilco_agent import envs as _envs  # noqa: F401  (registers the environments)
+from pilco_agent import envs as _envs  # noqa: F401,E402  (registers the environments)
+from pilco_agent.agent import PilcoAgent  # noqa: E402
+
+__all__ = ["PilcoAgent", "__version__"]

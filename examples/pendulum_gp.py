@@ -1,0 +1,44 @@
+"""Learn the pendulum swing-up with the GP agent (thesis defaults) and save the figures.
+
+    python examples/pendulum_gp.py [--seed 0] [--iterations 10] [--out out]
+"""
+import argparse
+import os
+import time
+
+import gymnasium as gym
+
+import pilco_agent  # noqa: F401  (registers pilco/PendulumODE-v0)
+from pilco_agent import PilcoAgent
+from pilco_agent.plots import plot_agent_trial, plot_learning
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--out", default="out")
+    args = parser.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+
+    env = gym.make("pilco/PendulumODE-v0")
+    agent = PilcoAgent("rbf", env, dynamics="gp", seed=args.seed, verbose=1)
+    start = time.perf_counter()
+    agent.learn(n_iterations=args.iterations)
+    minutes = (time.perf_counter() - start) / 60
+
+    first = next((r for r in agent.history if r["success"]), None)
+    if first is None:
+        print(f"not solved in {args.iterations} iterations ({minutes:.1f} min)")
+    else:
+        print(f"solved: first successful trial after {first['iteration']} learning iterations, "
+              f"{first['timesteps'] * agent.dt:.1f} s of interaction in all "
+              f"(wall clock {minutes:.1f} min)")
+    plot_agent_trial(agent, os.path.join(args.out, "pendulum_gp_trial.png"))
+    plot_learning(agent.history, os.path.join(args.out, "pendulum_gp_learning.png"))
+    agent.save(os.path.join(args.out, "pendulum_gp_agent.zip"))
+    print(f"figures and agent written to {args.out}/")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,89 @@
+"""Figures PILCO users look at first (matplotlib, Agg backend; nothing is shown on screen).
+
+:func:`plot_trial`: a trial's predicted state trajectory and cost with 2-sigma bands against
+what really happened. :func:`plot_learning`: predicted and actual return per iteration.
+"""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_trial(trajectory, trial, dt: float, state_names=None, title=None, path=None):
+    """Predicted ``trajectory`` (a :class:`~pilco_agent.propagation.Trajectory`) against the
+    real ``trial`` (dict with ``states [T, D]``, ``next_states [T, D]``, ``costs [T]``).
+
+    One panel per state dimension and one for the immediate cost: predicted mean with a
+    2-standard-deviation band, the real trajectory as dots. Saved as PNG when ``path`` is given;
+    returns the figure.
+    """
+    means, covs = np.asarray(trajectory.means), np.asarray(trajectory.covs)
+    D = means.shape[1]
+    names = list(state_names) if state_names else [f"x{i}" for i in range(D)]
+    real = np.concatenate([trial["states"][:1], trial["next_states"]])
+    T_pred, T_real = means.shape[0] - 1, real.shape[0] - 1
+    t_pred = np.arange(T_pred + 1) * dt
+    t_real = np.arange(T_real + 1) * dt
+    fig, axes = plt.subplots(D + 1, 1, figsize=(7, 2.2 * (D + 1)), sharex=True)
+    for i in range(D):
+        ax = axes[i]
+        sd = np.sqrt(np.maximum(covs[:, i, i], 0.0))
+        ax.fill_between(t_pred, means[:, i] - 2 * sd, means[:, i] + 2 * sd, alpha=0.3,
+                        color="C0", label="predicted ±2σ")
+        ax.plot(t_pred, means[:, i], color="C0", label="predicted mean")
+        ax.plot(t_real, real[:, i], "o", ms=3, color="C3", label="real trial")
+        ax.set_ylabel(names[i])
+    ax = axes[D]
+    c, v = np.asarray(trajectory.cost_mean), np.asarray(trajectory.cost_var)
+    sd = np.sqrt(np.maximum(v, 0.0))
+    tc = t_pred[1:]
+    ax.fill_between(tc, np.clip(c - 2 * sd, 0, None), c + 2 * sd, alpha=0.3, color="C0")
+    ax.plot(tc, c, color="C0", label="predicted E[c] ±2σ")
+    ax.plot(t_real[1:], trial["costs"], "o", ms=3, color="C3", label="real cost")
+    ax.set_ylabel("cost")
+    ax.set_xlabel("time [s]")
+    axes[0].legend(loc="best", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def plot_learning(history, path=None, title="PILCO learning"):
+    """Predicted and real return ``J`` per iteration, successes marked."""
+    it = [r["iteration"] for r in history]
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.plot(it, [r["predicted_return"] for r in history], "o-", label="predicted J")
+    ax.plot(it, [r["trial_return"] for r in history], "s-", label="real J")
+    ok = [r["iteration"] for r in history if r.get("success")]
+    if ok:
+        ax.plot(ok, [r["trial_return"] for r in history if r.get("success")], "*", ms=12,
+                color="C2", label="success")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("cumulative cost J")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def plot_agent_trial(agent, path=None):
+    """The agent's last prediction against its last trial (after ``learn``)."""
+    if agent.last_trajectory is None or agent.last_trial is None:
+        raise ValueError("the agent has no learned trial to plot yet: call learn() first")
+    rec = agent.history[-1] if agent.history else {}
+    title = (f"iteration {rec.get('iteration', '?')}: predicted J = "
+             f"{rec.get('predicted_return', float('nan')):.2f}, real J = "
+             f"{rec.get('trial_return', float('nan')):.2f}")
+    return plot_trial(agent.last_trajectory, agent.last_trial, agent.dt, agent.state_names,
+                      title, path)
