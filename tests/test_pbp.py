@@ -21,7 +21,7 @@ from pilco_agent.models.base import DynamicsModel, NotFittedError
 from pilco_agent.models.pbp import PBPModel, _ADFTrainer, _Net
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from _pbp_mc import mc_moments  # noqa: E402
+from _pbp_mc import mc_moments
 
 
 def _dynamics_data(n=300, seed=0):
@@ -154,7 +154,7 @@ def test_boston_split0_in_the_papers_range():
     X, Y = _boston()
     n = len(X)
     perm = np.random.RandomState(1).choice(range(n), n, replace=False)
-    tr, te = perm[:int(round(0.9 * n))], perm[int(round(0.9 * n)):]
+    tr, te = perm[:round(0.9 * n)], perm[round(0.9 * n):]
     model = PBPModel(hidden=(50,), epochs=40, seed=0).fit(X[tr], Y[tr])
     mean, var = model.predict(X[te], include_noise=True)
     rmse = float(np.sqrt(np.mean((mean - Y[te]) ** 2)))
@@ -194,7 +194,7 @@ def test_gaussian_inputs_against_mc(trained_2x50, sd):
     S = np.diag((sd * xs) ** 2)
     n = 100_000
     for i in (0, 3):
-        mean, cov, C, se_m, se_v = mc_moments(model, X[i], S, n, np.random.default_rng(10 + i))
+        mean, cov, C, se_m, _ = mc_moments(model, X[i], S, n, np.random.default_rng(10 + i))
         sd_f = np.sqrt(np.diag(cov))
         model.propagation = "full"
         M, So, Co = model.predict_moments(X[i], S)
@@ -206,7 +206,7 @@ def test_gaussian_inputs_against_mc(trained_2x50, sd):
         se_C = np.sqrt(np.outer(np.diag(S), np.diag(cov)) / n)
         assert np.all(np.abs(Co - C) < 5 * se_C + 0.1 * np.abs(C).max())
         model.propagation = "diagonal"
-        Md, Sd, _ = model.predict_moments(X[i], S)
+        _, Sd, _ = model.predict_moments(X[i], S)
         assert np.all(np.diag(Sd) / np.diag(cov) < 0.7)      # the factorised pass under-estimates
         assert Sd[0, 1] == 0.0
         model.propagation = "full"
@@ -223,7 +223,7 @@ def test_predict_moments_gradients_match_finite_differences():
         A = rng.standard_normal((3, 3))
         m0, S0 = X[5] + 0.1, 0.2 * A @ A.T + 0.05 * np.eye(3)
 
-        def f(m, S):
+        def f(m, S, model=model, wM=wM, wS=wS, wC=wC):
             M, So, C = model.predict_moments(m, S)
             return anp.sum(wM * M) + anp.sum(wS * So) + anp.sum(wC * C)
 

@@ -1,0 +1,71 @@
+"""Fit time of PBPModel on the pendulum-sized problem, with a same-run baseline.
+
+440 transitions, 4 inputs, 2 outputs, 4x50 network.  Prints seconds per fit and per ADF step
+for a short run of ``--epochs`` (default 350, the thesis' setting), and, as a baseline measured
+in the same run, the cost of one plain numpy matmul chain of the same sizes per step, so the
+figures can be read on a loaded machine.  Also the effect of warm starting (noise estimate and
+test RMSE after a second fit on more data).
+
+    python benchmarks/bench_pbp_fit.py [--epochs 350]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from pilco_agent.models.pbp import PBPModel
+
+
+def data(n, seed):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, 4))
+    Y = np.stack([np.sin(1.5 * X[:, 0]) + 0.5 * X[:, 1] * X[:, 3],
+                  np.cos(X[:, 2]) * X[:, 3] + 0.3 * X[:, 0]], 1)
+    return X, Y + 0.05 * rng.standard_normal((n, 2))
+
+
+def baseline_us():
+    """Microseconds for a forward+backward-sized chain of 10 small matmuls (2x50x51)."""
+    M = np.random.default_rng(0).standard_normal((2, 50, 51))
+    v = np.ones((2, 51, 1))
+    t = time.perf_counter()
+    for _ in range(2000):
+        for _ in range(10):
+            np.matmul(M, v)
+    return (time.perf_counter() - t) / 2000 * 1e6
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--epochs", type=int, default=350)
+    args = ap.parse_args()
+    X, Y = data(440, 0)
+    Xt, Yt = data(500, 1)
+    b0 = baseline_us()
+    model = PBPModel(hidden=(50, 50, 50, 50), epochs=args.epochs, seed=0).fit(X, Y)
+    info = model.fit_info
+    per_step = info["seconds"] / (args.epochs * 440) * 1e6
+    b1 = baseline_us()
+    rmse = np.sqrt(np.mean((model.predict(Xt)[0] - Yt) ** 2, axis=0))
+    print(f"4x50, 440 x (4 -> 2), {args.epochs} epochs: {info['seconds']:.1f} s "
+          f"({per_step:.0f} us per ADF step updating both networks); "
+          f"reverted updates {info['reverted_updates']}")
+    print(f"baseline: 10 matmuls 2x50x51 = {0.5 * (b0 + b1):.1f} us  "
+          f"-> step / baseline = {per_step / (0.5 * (b0 + b1)):.1f}")
+    print(f"noise variance {np.round(info['noise_variance'], 5)} (true 0.0025), "
+          f"test RMSE {np.round(rmse, 4)}, lambda {np.round(info['lambda_mean'], 3)}")
+    # warm start: fit on 220 points, then on all 440 -- warm vs cold second fit
+    for warm in (False, True):
+        m = PBPModel(hidden=(50, 50, 50, 50), epochs=max(1, args.epochs // 5), seed=0,
+                     warm_start=warm)
+        m.fit(X[:220], Y[:220]).fit(X, Y)
+        r = np.sqrt(np.mean((m.predict(Xt)[0] - Yt) ** 2, axis=0))
+        v = np.median(m.predict(Xt)[1], axis=0)
+        print(f"warm_start={warm}: second fit {m.fit_info['seconds']:.1f} s, test RMSE "
+              f"{np.round(r, 4)}, median latent var {np.round(v, 5)}")
+
+
+if __name__ == "__main__":
+    main()
