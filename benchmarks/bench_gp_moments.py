@@ -18,7 +18,7 @@ erratic (threads spin waiting for descheduled siblings; medians of 10-50 ms were
 1 ms call). The benchmark therefore limits BLAS to one thread by default (threadpoolctl);
 ``--blas-threads 0`` keeps the library default for comparison.
 
-Run: ``python benchmarks/bench_gp_moments.py [--repeats 30] [--blas-threads 1]``
+Run: ``python benchmarks/bench_gp_moments.py [--repeats 30] [--blas-threads 1] [--clock cpu]``
 """
 from __future__ import annotations
 
@@ -74,13 +74,16 @@ def naive_moments(m, S, X, Y, ell, sf2, sn2):
     return anp.stack(M), anp.stack(rows), anp.stack(C, axis=1)
 
 
+CLOCK = time.perf_counter
+
+
 def median_time(fn, repeats):
     fn()                                                                   # warm-up
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(CLOCK() - t0)
     return float(np.median(ts))
 
 
@@ -89,7 +92,12 @@ def main():
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--blas-threads", type=int, default=1,
                         help="BLAS threads during the timings (0: library default)")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall time, or this process' CPU time (steadier when other jobs "
+                             "share the cores; meaningful with --blas-threads 1)")
     args = parser.parse_args()
+    global CLOCK
+    CLOCK = time.perf_counter if args.clock == "wall" else time.process_time
     if args.blas_threads > 0:
         from threadpoolctl import threadpool_limits
         with threadpool_limits(limits=args.blas_threads, user_api="blas"):
@@ -101,8 +109,8 @@ def main():
 def run(args):
     rng = np.random.default_rng(0)
     D, E = 4, 2
-    print(f"D={D}, E={E}; median of {args.repeats} repeats; times in ms; BLAS threads: "
-          f"{args.blas_threads or 'default'}")
+    print(f"D={D}, E={E}; median of {args.repeats} repeats; times in ms ({args.clock} clock); BLAS "
+          f"threads: {args.blas_threads or 'default'}")
     print(f"{'N':>4} {'variant':>9} {'value':>9} {'value+grad':>11} {'value ratio':>12} "
           f"{'grad ratio':>11}")
     for N in (300, 400):

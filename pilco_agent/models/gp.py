@@ -166,20 +166,18 @@ def _forward(m, S, X, beta, ell, sf2, iK, keep=False):
     np.exp(Q, out=Q)                                             # [P, N, N]
     Qbb = (Q @ beta[ib][:, :, None])[:, :, 0]                    # Q_ab beta_b, [P, N]
     vals = np.einsum("pn,pn->p", beta[ia], Qbb) - M[ia] * M[ib]
-    iKQ = None
     if iK is not None:
-        iKQ = iK * Q[diag_pos]                                   # [E, N, N], symmetric
-        vals[diag_pos] += sf2 - iKQ.sum(axis=(1, 2))
+        vals[diag_pos] += sf2 - np.einsum("enk,enk->e", iK, Q[diag_pos])
     V = (scatter @ vals).reshape(E, E)
     if not keep:
         return M, V, C, None
     cache = {"S": S, "inp": inp, "iL": iL, "Psi": Psi, "inpPsi": inpPsi, "q": q, "bq": bq,
              "r": r, "y": y, "dab": dab, "dd": dd, "A": A, "Pm": Pm, "U": U, "UaP": UaP,
-             "UbP": UbP, "Q": Q, "Qbb": Qbb, "iKQ": iKQ, "M": M}
+             "UbP": UbP, "Q": Q, "Qbb": Qbb, "M": M}
     return M, V, C, cache
 
 
-def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True):
+def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True, want_beta=True):
     """VJP of ``(M, V, C)`` w.r.t. ``(m, S, X, beta, ell, sf2, iK)`` given the forward cache.
 
     Every ``[P, N, N]`` operation is a GEMM/GEMV on the cached ``Q`` (``H = W o Q`` with
@@ -188,7 +186,7 @@ def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True):
     E, D = ell.shape
     ia, ib, is_diag, diag_pos, _ = _pairs(E)
     inp, iL, Psi, q, bq, M = c["inp"], c["iL"], c["Psi"], c["q"], c["bq"], c["M"]
-    Q, U, Qbb, iKQ = c["Q"], c["U"], c["Qbb"], c["iKQ"]
+    Q, U, Qbb = c["Q"], c["U"], c["Qbb"]
     Sbar = np.zeros((D, D))
     inpbar = np.zeros_like(inp)
     ellbar = np.zeros_like(ell)
@@ -202,19 +200,23 @@ def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True):
     gM = gM - (gV + gV.T) @ M
     ba, bb = beta[ia], beta[ib]
     Ua, Ub, UaP, UbP, Pm = U[ia], U[ib], c["UaP"], c["UbP"], c["Pm"]
-    Qta = (ba[:, None, :] @ Q)[:, 0, :]                          # Q_ab^T beta_a, [P, N]
-    np.add.at(betabar, ia, gp[:, None] * Qbb)
-    np.add.at(betabar, ib, gp[:, None] * Qta)
-    # H = W o Q: row sums rs, column sums cs, H Ub and H^T UaP
+    # H = W o Q: row sums rs, column sums cs, H Ub and H^T UaP (two GEMMs over Q)
+    QbUb = Q @ (bb[:, :, None] * Ub)                             # [P, N, D]
+    QtaUaP = Q.transpose(0, 2, 1) @ np.concatenate([ba[:, :, None] * UaP, ba[:, :, None]], 2)
+    Qta = QtaUaP[:, :, D]                                        # Q_ab^T beta_a, [P, N]
+    if want_beta:
+        np.add.at(betabar, ia, gp[:, None] * Qbb)
+        np.add.at(betabar, ib, gp[:, None] * Qta)
     rs = gp[:, None] * ba * Qbb
     cs = gp[:, None] * bb * Qta
-    HUb = (gp[:, None, None] * ba[:, :, None]) * (Q @ (bb[:, :, None] * Ub))
-    HtUaP = (gp[:, None, None] * bb[:, :, None]) * (Q.transpose(0, 2, 1) @ (ba[:, :, None] * UaP))
+    HUb = (gp[:, None, None] * ba[:, :, None]) * QbUb
+    HtUaP = (gp[:, None, None] * bb[:, :, None]) * QtaUaP[:, :, :D]
     if iK is not None:
         gd = gp[diag_pos]
         sf2bar += gd
-        Ud = U                                                   # Ua = Ub = U_a on the diagonal
-        prod = iKQ @ np.concatenate([Ud, UaP[diag_pos], np.ones((E, inp.shape[0], 1))], axis=2)
+        iKQ = iK * Q[diag_pos]                                   # [E, N, N], symmetric
+        # Ua = Ub = U_a on the diagonal
+        prod = iKQ @ np.concatenate([U, UaP[diag_pos], np.ones((E, inp.shape[0], 1))], axis=2)
         rsd = gd[:, None] * prod[:, :, 2 * D]                    # iKQ symmetric: rows = columns
         rs[diag_pos] -= rsd
         cs[diag_pos] -= rsd
@@ -258,7 +260,8 @@ def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True):
     rbar = np.einsum("edf,ed->ef", Psi, ybar)                    # Psi sym
     inpbar += bq.T @ rbar
     bqbar = rbar @ inp.T + gM[:, None]                           # [E, N]
-    betabar += bqbar * q
+    if want_beta:
+        betabar += bqbar * q
     h = bqbar * bq                                               # d/d log q
     sf2bar += h.sum(axis=1) / sf2
     ldBbar = -0.5 * h.sum(axis=1)
@@ -305,7 +308,7 @@ def _se_moments_vjp(argnums, ans, args, kwargs):
         gV = g[E:E + E * E].reshape(E, E)
         gC = g[E + E * E:].reshape(D, E)
         grads = _backward(cache, gM, gV, gC, m, S, X, beta, ell, sf2, iK,
-                          want_iK=6 in argnums)
+                          want_iK=6 in argnums, want_beta=3 in argnums)
         return tuple(grads[i] for i in argnums)
 
     return vjp
