@@ -28,12 +28,12 @@ in the thesis). Training targets are stacked output-major, ``vec(Y) = [Y[:, 0]; 
 Moments for a Gaussian input ``x ~ N(m, S)`` (derivation in ``docs/convolution_process.md``)
 ----------------------------------------------------------------------------------------------
 With ``beta = (K + Sigma_eps)^-1 vec(Y)`` (``beta[l, p]``), ``eta_p = X_p - m`` and
-``W = beta beta^T - (K + Sigma_eps)^-1`` (``W[l, p, k, q]``):
+``W = beta beta^T - (K + Sigma_eps)^-1`` (entries ``W[(l,p),(k,q)]``):
 
 * mean (eqs. 2.42-2.44): ``M_i = sum_{l,r,p} P_ilrp beta_lp`` with
   ``P_ilrp = w_ilr |A_ilr + S|^(-1/2) exp(-1/2 eta_p^T (A_ilr + S)^-1 eta_p)``;
 * covariance (eqs. 2.46-2.50, law of total covariance):
-  ``Cov_ij = Upsilon_ij + sum W[l,p,k,q] Q[i,l,j,k,p,q] - M_i M_j`` with
+  ``Cov_ij = Upsilon_ij + sum W[(l,p),(k,q)] Q[i,l,j,k,p,q] - M_i M_j`` with
   ``Upsilon_ij = k_ij(x, x) = sum_r c_ijr`` (eq. 2.47) and
   ``Q[i,l,j,k,p,q] = E_x[k_il(x, X_p) k_jk(x, X_q)]`` (the thesis' ``O_ij``), evaluated for each
   pair of components ``a = (i,l,r)``, ``b = (j,k,s)`` as
@@ -185,6 +185,13 @@ def _nll_and_grad(theta, X, y, E, R, D):
     return nll, np.asarray(vjp(G), dtype=float), n_esc
 
 
+def w_matrix(beta_flat, Kinv, E: int, N: int) -> np.ndarray:
+    """``W [N, N, E, E]``, ``W[p, q, l, k] = beta_lp beta_kq - Ky^-1[(l, p), (k, q)]`` from the
+    output-major ``beta_flat [E N]`` and ``Kinv [E N, E N]`` (contiguous, for :func:`cp_moments`)."""
+    W = (np.outer(beta_flat, beta_flat) - Kinv).reshape(E, N, E, N)
+    return np.ascontiguousarray(np.transpose(W, (1, 3, 0, 2)))
+
+
 def _inv_sym(Mat):
     """Batched inverse of symmetric positive definite ``[..., D, D]`` (autograd-friendly)."""
     return anp.linalg.inv(Mat)
@@ -199,8 +206,9 @@ def _diag_embed(v):
 def cp_moments_reference(m, S, X, beta, W, params):
     """Moments of ``g(x)``, ``x ~ N(m [D], S [D, D])``, for a CP conditioned on ``X [N, D]``.
 
-    ``beta [E, N]`` is ``(K + Sigma_eps)^-1 vec(Y)`` reshaped, ``W [E, N, E, N]`` is
-    ``beta beta^T - (K + Sigma_eps)^-1`` reshaped. Returns ``(M [E], Cov [E, E], C [D, E])``:
+    ``beta [E, N]`` is ``(K + Sigma_eps)^-1 vec(Y)`` reshaped, ``W [N, N, E, E]`` holds
+    ``W[p, q, l, k] = (beta beta^T - (K + Sigma_eps)^-1)[(l, p), (k, q)]`` (this layout makes the
+    contraction with ``Q`` a plain matrix product; see :func:`w_matrix`). Returns ``(M [E], Cov [E, E], C [D, E])``:
     mean and covariance of the latent ``g(x)`` (cross-output terms included) and
     ``C = Cov[x, g(x)]``. Written with ``autograd.numpy``: differentiable w.r.t. ``m``, ``S``.
 
@@ -244,8 +252,9 @@ def cp_moments_reference(m, S, X, beta, W, params):
     Q = (coef[:, None] * coef[None, :])[:, :, None, None] * anp.exp(logQ)
     Q = anp.sum(anp.reshape(Q, (E, E, R, E, E, R, N, N)), axis=(2, 5))    # [i, l, j, k, p, q]
     Q = anp.reshape(anp.transpose(Q, (0, 2, 1, 4, 3, 5)), (E * E, E * N * E * N))
+    Wf = np.reshape(np.transpose(W, (2, 0, 3, 1)), (-1,))              # [(l, p, k, q)]
     Ups = cp_prior_cov(params)
-    Cov = Ups + anp.reshape(anp.dot(Q, anp.reshape(W, (-1,))), (E, E)) - anp.outer(M, M)
+    Cov = Ups + anp.reshape(anp.dot(Q, Wf), (E, E)) - anp.outer(M, M)
     Cov = 0.5 * (Cov + anp.transpose(Cov))
     return M, Cov, C
 
@@ -285,8 +294,9 @@ def _component_maps(E: int, R: int):
 def cp_moments(m, S, X, beta, W, params):
     """Moments of ``g(x)``, ``x ~ N(m [D], S [D, D])``, for a CP conditioned on ``X [N, D]``.
 
-    ``beta [E, N]`` is ``(K + Sigma_eps)^-1 vec(Y)`` reshaped, ``W [E, N, E, N]`` is
-    ``beta beta^T - (K + Sigma_eps)^-1`` reshaped. Returns ``(M [E], Cov [E, E], C [D, E])``:
+    ``beta [E, N]`` is ``(K + Sigma_eps)^-1 vec(Y)`` reshaped, ``W [N, N, E, E]`` holds
+    ``W[p, q, l, k] = (beta beta^T - (K + Sigma_eps)^-1)[(l, p), (k, q)]`` (this layout makes the
+    contraction with ``Q`` a plain matrix product; see :func:`w_matrix`). Returns ``(M [E], Cov [E, E], C [D, E])``:
     mean and covariance of the latent ``g(x)`` (cross-output terms included) and
     ``C = Cov[x, g(x)]``. Written with ``autograd.numpy``: differentiable w.r.t. ``m``, ``S``.
 
@@ -328,8 +338,7 @@ def cp_moments(m, S, X, beta, W, params):
     cross = anp.matmul(zT, anp.swapaxes(zb, 1, 2))                     # [P, N, N]
     logQ = ea[:, :, None] + eb[:, None, :] + cross - 0.5 * logdetR[:, None, None]
     Q = (coef[pu] * coef[pv])[:, None, None] * anp.exp(logQ)           # [P, N, N]
-    Wt = np.reshape(np.transpose(W, (1, 3, 0, 2)), (N * N, E * E))     # [(p,q), (l,k)]
-    T2 = anp.dot(anp.reshape(Q, (-1, N * N)), Wt)                      # [P, E^2]
+    T2 = anp.dot(anp.reshape(Q, (-1, N * N)), np.reshape(W, (N * N, E * E)))   # [P, E^2]
     quad_terms = anp.reshape(anp.dot(anp.reshape(T2, (-1,)), scatter), (E, E))
     Cov = cp_prior_cov(params) + quad_terms - anp.outer(M, M)
     Cov = 0.5 * (Cov + anp.transpose(Cov))
@@ -571,7 +580,7 @@ class ConvolutionProcessModel(DynamicsModel):
         self._X, self._Y, self._params = X.copy(), Y.copy(), params
         self._L = L
         self._beta = alpha.reshape(E, N)
-        self._W = (np.outer(alpha, alpha) - Kinv).reshape(E, N, E, N)
+        self._W = w_matrix(alpha, Kinv, E, N)
         self._nll, self._jitter, self._n_escalations = float(nll), float(jitter), int(n_esc)
 
     def log_marginal_likelihood(self, params: dict | None = None) -> float:
