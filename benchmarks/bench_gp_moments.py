@@ -115,6 +115,16 @@ def run(args):
           f"{'grad ratio':>11}")
     for N in (300, 400):
         bench_size(N, rng, args)
+    # hyper-parameter fit on pendulum-like transitions (default settings: 3 runs per output)
+    for N in (300, 400):
+        th, w, u = rng.uniform(-np.pi, np.pi, N), 2 * rng.normal(size=N), rng.uniform(-2.5, 2.5, N)
+        X = np.stack([w, np.sin(th), np.cos(th), u], 1)
+        Y = np.stack([0.1 * (-14.7 * np.sin(th) + 3 * u - 0.03 * w), 0.1 * w], 1)
+        Y = Y + 0.01 * rng.normal(size=Y.shape)
+        t0 = time.perf_counter()
+        model = GPModel(seed=0).fit(X, Y)
+        print(f"{N:>4} GPModel().fit: {time.perf_counter() - t0:6.2f} s wall, noise std "
+              f"{np.sqrt(model.noise_variance).round(4)} (true 0.01)")
 
 
 def bench_size(N, rng, args):

@@ -42,6 +42,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 from autograd.extend import defvjp_argnums, primitive
+from threadpoolctl import threadpool_limits
 
 from pilco_agent import _validation
 from pilco_agent.linalg import FactorizationError, robust_cholesky
@@ -425,6 +426,10 @@ class GPModel(DynamicsModel):
       ``s_a`` the target scale (``var(Y[:, a])``, or its second moment for a constant column, or
       1 for an all-zero one), so duplicate points never make ``K + sn^2 I`` singular.
     * Targets are modelled with a zero prior mean (as PILCO does): the moment formulas assume it.
+    * The fit runs with single-threaded BLAS (``threadpoolctl``) up to N = 2000: on these small
+      matrices multi-threaded OpenBLAS mostly spins (170x slower likelihood evaluations were
+      measured on a loaded 2-core machine). Prediction leaves the BLAS thread setting alone;
+      wrap a whole policy optimisation in ``threadpool_limits(1, "blas")`` for the same reason.
     * After a fit (or :meth:`from_hyperparameters`/:meth:`from_saved`) the Cholesky factors
       (:func:`~pilco_agent.linalg.robust_cholesky`), ``iK [E, N, N]`` and ``beta [E, N]`` are
       precomputed; :meth:`predict_moments` does no factorisation.
@@ -599,7 +604,7 @@ class GPModel(DynamicsModel):
         elif not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy Generator or None, got {type(rng).__name__}")
         t0 = time.perf_counter()
-        D = X.shape[1]
+        N, D = X.shape
         E = Y.shape[1]
         std_x = X.std(axis=0)
         std_x = np.where(std_x > 0, std_x, 1.0)
@@ -610,6 +615,9 @@ class GPModel(DynamicsModel):
         sn2 = np.empty(E)
         nlml, objective, per_run, messages = [], [], [], []
         jitter_fit = 0
+        # Multi-threaded BLAS on matrices this small mostly spins: one likelihood evaluation at
+        # N = 40 took 24 ms instead of 0.14 ms on a loaded 2-core machine. Single-threaded then.
+        blas_limit = 1 if N <= 2000 else None
         for a in range(E):
             y = Y[:, a]
             scale = self._target_scale(y)
@@ -622,7 +630,12 @@ class GPModel(DynamicsModel):
             counter = {"jitter": 0}
 
             def obj(theta, y=y, floor=floor, counter=counter):
-                v, g, n = _nlml_and_grad(theta, X, y, D2raw, floor)
+                try:
+                    v, g, n = _nlml_and_grad(theta, X, y, D2raw, floor)
+                except FactorizationError:
+                    return 1e25, np.zeros_like(theta)
+                if not np.isfinite(v) or not np.all(np.isfinite(g)):
+                    return 1e25, np.zeros_like(theta)
                 counter["jitter"] += n
                 if self.snr_penalty:
                     pv, pg = _hypcurb(theta, log_std_x, self.penalty_power, self.penalty_ls,
@@ -635,15 +648,15 @@ class GPModel(DynamicsModel):
             for r in range(self.n_restarts + 1):
                 start = theta0 if r == 0 else np.clip(theta0 + rng.standard_normal(D + 2),
                                                       lo, hi)
-                try:
+                with threadpool_limits(limits=blas_limit, user_api="blas"):
                     res = scipy.optimize.minimize(obj, start, jac=True, method="L-BFGS-B",
                                                   bounds=list(zip(lo, hi)),
                                                   options={"maxiter": self.max_iter})
-                except FactorizationError as exc:        # a restart that cannot be factorised
+                    f0, _ = obj(start)
+                if min(float(res.fun), f0) >= 1e25:      # no factorisable point on this run
                     runs.append(None)
-                    messages.append(f"output {a} run {r}: {exc}")
+                    messages.append(f"output {a} run {r}: kernel matrix never factorised")
                     continue
-                f0, _ = obj(start)
                 theta, fval = (res.x, float(res.fun)) if res.fun <= f0 else (start, float(f0))
                 runs.append(fval)
                 if best is None or fval < best[1]:
@@ -654,12 +667,14 @@ class GPModel(DynamicsModel):
             ell[a] = np.exp(theta[:D])
             sf2[a] = np.exp(2 * theta[D])
             sn2[a] = np.exp(2 * theta[D + 1]) + floor
-            nlml.append(float(_nlml_and_grad(theta, X, y, D2raw, floor)[0]))
+            with threadpool_limits(limits=blas_limit, user_api="blas"):
+                nlml.append(float(_nlml_and_grad(theta, X, y, D2raw, floor)[0]))
             objective.append(fval)
             per_run.append(runs)
             messages.append(f"output {a}: {msg}")
             jitter_fit += counter["jitter"]
-        jitter = self._set_state(X.copy(), Y.copy(), ell, sf2, sn2)
+        with threadpool_limits(limits=blas_limit, user_api="blas"):
+            jitter = self._set_state(X.copy(), Y.copy(), ell, sf2, sn2)
         self.fit_info = {"nlml": nlml, "objective": objective, "objective_per_run": per_run,
                          "restarts": self.n_restarts, "jitter_escalations": int(jitter),
                          "jitter_escalations_during_fit": int(jitter_fit),
