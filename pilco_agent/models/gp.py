@@ -10,6 +10,12 @@ Two layers:
   (whose parameters are ``X``, ``beta``, ``lengthscales``) both get cheap gradients.
   :func:`se_moments_reference` is the same maths written plainly with ``autograd.numpy``; the
   tests check the primitive's values and VJP against it, and both against Monte Carlo.
+  On a traced call the forward pass keeps its intermediates (``Q [P, N, N]`` and a few small
+  arrays) for the VJP, so the backward pass is a handful of GEMMs over ``Q``; untraced calls
+  keep nothing. The custom VJP is first order only (no Hessians through it; the reference
+  function supports those). At the pendulum size (N = 300, D = 4, E = 2) value + gradient take
+  about 2.4 ms against 17 ms for autograd's trace of the reference
+  (``benchmarks/bench_gp_moments.py``).
 * :class:`GPModel` -- a :class:`~pilco_agent.models.base.DynamicsModel`: one GP per output,
   hyper-parameters by type-II maximum likelihood (L-BFGS-B from scipy on analytic gradients of
   the negative log marginal likelihood plus PILCO's ``hypCurb`` hyper-prior penalty), with
