@@ -17,7 +17,8 @@ from autograd import grad
 from pilco_agent.models.base import NotFittedError
 from pilco_agent.models.convolution import (PARAM_NAMES, ConvolutionProcessModel, _nll_and_grad,
                                             cp_kernel, cp_moments, cp_moments_reference,
-                                            cp_neg_log_marginal_likelihood, cp_prior_cov,
+                                            cp_hyper_penalty, cp_neg_log_marginal_likelihood,
+                                            cp_prior_cov,
                                             pack_params, param_shapes)
 from tests.mc import assert_grad_close, assert_mean_close, central_fd, random_cov
 
@@ -115,14 +116,16 @@ def test_gram_symmetric_positive_definite():
         assert ev.min() > -1e-10 * ev.max()
         np.linalg.cholesky(K + np.kron(np.diag(np.exp(p["log_noise"])), np.eye(N)))
         # the prior covariance of the outputs at one point is the diagonal block
-        assert np.allclose(np.asarray(cp_prior_cov(p)), np.asarray(cp_kernel(X[:1], X[:1], p))[:, 0, :, 0])
+        K11 = np.asarray(cp_kernel(X[:1], X[:1], p))[:, 0, :, 0]
+        assert np.allclose(np.asarray(cp_prior_cov(p)), K11)
 
 
 def test_shared_latent_gp_limit():
     """R = 1, smoothing widths -> 0: g_i = s_i u with u ~ GP(0, alpha^2 SE(Lambda_u)).
 
     The posterior of u given y_i = s_i u + eps_i (i = 1..E) is a GP regression on the combined
-    targets y~_p = sum_i s_i y_ip / sigma_i^2 / tau with noise 1 / tau, tau = sum_i s_i^2 / sigma_i^2.
+    targets y~_p = sum_i s_i y_ip / sigma_i^2 / tau with noise 1 / tau,
+    tau = sum_i s_i^2 / sigma_i^2.
     """
     rng = np.random.default_rng(5)
     E, D, N = 3, 2, 20
@@ -305,6 +308,14 @@ def test_marginal_likelihood_gradient():
     dense = -scipy.stats.multivariate_normal.logpdf(Y.T.ravel(), np.zeros(E * N), Ky)
     assert nll == pytest.approx(dense, rel=1e-10)
     assert_grad_close(g, central_fd(f, theta, eps=1e-6), rtol=1e-6, what="dNLL/dtheta")
+    # the hyper-prior penalty added to the fit objective; parameters far out, so it is not ~0
+    far = theta.copy()
+    far[-E:] = np.log(1e-9)                                   # SNR ~ 3e4: inside the wall
+    log_std_x = np.log(np.std(X, axis=0))
+    pen = lambda th: cp_hyper_penalty(th, log_std_x, E, R, D)  # noqa: E731
+    assert pen(far) > 1.0
+    assert_grad_close(grad(pen)(far), central_fd(pen, far, eps=1e-6), rtol=1e-6,
+                      what="d penalty / dtheta")
 
 
 def test_ml_fit_at_least_as_good_as_generating_parameters():
@@ -315,19 +326,28 @@ def test_ml_fit_at_least_as_good_as_generating_parameters():
     Ky = dense_gram(X, p_true) + np.kron(np.diag(np.exp(p_true["log_noise"])), np.eye(N))
     Y = (np.linalg.cholesky(Ky) @ rng.standard_normal(E * N)).reshape(E, N).T
     nll_true = cp_neg_log_marginal_likelihood(p_true, X, Y)
-    model = ConvolutionProcessModel(n_latent=R, n_restarts=2, seed=0).fit(X, Y)
+    model = ConvolutionProcessModel(n_latent=R, n_restarts=2, snr_penalty=False,
+                                    seed=0).fit(X, Y)
     info = model.fit_info
     assert info["neg_log_marginal_likelihood"] <= nll_true + 1e-6
     assert info["neg_log_marginal_likelihood"] == pytest.approx(
         cp_neg_log_marginal_likelihood(model.params, X, Y), rel=1e-10)
-    assert info["neg_log_marginal_likelihood"] == pytest.approx(min(info["run_nll"]))
+    assert info["objective"] == pytest.approx(min(info["run_objective"]))
+    assert info["penalty"] == 0.0
     assert info["n_runs"] == 3 and not info["subsampled"]
     json.dumps(info)
+    # with the hyper-prior, the fitted objective beats the generating parameters' objective
+    pen = ConvolutionProcessModel(n_latent=R, n_restarts=2, seed=0).fit(X, Y)
+    log_std_x = np.log(np.std(X, axis=0))
+    obj_true = nll_true + cp_hyper_penalty(pack_params(p_true), log_std_x, E, R, D)
+    assert pen.fit_info["objective"] <= obj_true + 1e-6
+    assert pen.fit_info["penalty"] == pytest.approx(
+        cp_hyper_penalty(pack_params(pen.params), log_std_x, E, R, D), rel=1e-8, abs=1e-12)
     # noise variances respect the floor
     assert np.all(model.hyperparameters["noise_var"] >= 1e-6 * np.var(Y, 0) * (1 - 1e-9))
     # same seed, same fit
     again = ConvolutionProcessModel(n_latent=R, n_restarts=2, seed=0).fit(X, Y)
-    assert np.array_equal(pack_params(again.params), pack_params(model.params))
+    assert np.array_equal(pack_params(again.params), pack_params(pen.params))
 
 
 def test_max_points_caps_training_set_with_warning():
@@ -370,6 +390,8 @@ def test_bad_input_raises_clear_errors(model):
         ConvolutionProcessModel(noise_floor=-1.0)
     with pytest.raises(ValueError, match="max_points"):
         ConvolutionProcessModel(max_points=0)
+    with pytest.raises(TypeError, match="snr_penalty"):
+        ConvolutionProcessModel(snr_penalty="yes")
     fresh = ConvolutionProcessModel()
     assert not fresh.is_fitted
     with pytest.raises(NotFittedError):

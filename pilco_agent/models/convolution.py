@@ -8,7 +8,8 @@ Every output is a sum of convolutions of shared latent GPs with Gaussian smoothi
     G_ir(t) = s_ir N(t | 0, Lambda_ir),                  (amplitude s_ir, diagonal width Lambda_ir)
     u_r ~ GP(0, alpha_r^2 exp(-1/2 (z - z')^T Lambda_u_r^-1 (z - z'))),   independent over r.
 
-Writing the latent kernel as ``alpha_r^2 (2 pi)^(D/2) |Lambda_u_r|^(1/2) N(z - z' | 0, Lambda_u_r)``,
+Writing the latent kernel as
+``alpha_r^2 (2 pi)^(D/2) |Lambda_u_r|^(1/2) N(z - z' | 0, Lambda_u_r)``,
 the double integral of appendix C is the density at ``x - x'`` of a sum of three independent
 zero-mean Gaussians, which gives eq. 2.39 (with amplitudes; the printed exponent's
 ``(x~ - x~)`` is a typo for ``(x~ - x~')``):
@@ -60,14 +61,15 @@ import autograd.numpy as anp
 import numpy as np
 import scipy.linalg
 import scipy.optimize
-from autograd import make_vjp
+from autograd import make_vjp, value_and_grad
 from threadpoolctl import threadpool_limits
 
 from pilco_agent._validation import as_float_array, check_mean_cov, check_training_data
 from pilco_agent.linalg import FactorizationError, cho_solve, robust_cholesky
 from pilco_agent.models.base import DynamicsModel
 
-__all__ = ["ConvolutionProcessModel", "cp_kernel", "cp_prior_cov", "cp_moments", "cp_moments_reference",
+__all__ = ["ConvolutionProcessModel", "cp_kernel", "cp_prior_cov", "cp_moments",
+           "cp_moments_reference", "w_matrix",
            "cp_neg_log_marginal_likelihood", "PARAM_NAMES"]
 
 #: raw (unconstrained) hyper-parameters, in the order they are packed into a flat vector
@@ -131,7 +133,8 @@ def cp_kernel(X1, X2, params):
 
 
 def cp_prior_cov(params):
-    """``Upsilon [E, E]``: prior covariance of the outputs at one point, ``k_ij(x, x)`` (eq. 2.47)."""
+    """``Upsilon [E, E]``: prior covariance of the outputs at one point, ``k_ij(x, x)``
+    (eq. 2.47)."""
     _, w, logdetA = _components(params)
     return anp.sum(w * anp.exp(-0.5 * logdetA), axis=-1)
 
@@ -187,9 +190,29 @@ def _nll_and_grad(theta, X, y, E, R, D):
 
 def w_matrix(beta_flat, Kinv, E: int, N: int) -> np.ndarray:
     """``W [N, N, E, E]``, ``W[p, q, l, k] = beta_lp beta_kq - Ky^-1[(l, p), (k, q)]`` from the
-    output-major ``beta_flat [E N]`` and ``Kinv [E N, E N]`` (contiguous, for :func:`cp_moments`)."""
+    output-major ``beta_flat [E N]`` and ``Kinv [E N, E N]`` (contiguous, for
+    :func:`cp_moments`)."""
     W = (np.outer(beta_flat, beta_flat) - Kinv).reshape(E, N, E, N)
     return np.ascontiguousarray(np.transpose(W, (1, 3, 0, 2)))
+
+
+def cp_hyper_penalty(theta, log_std_x, E, R, D, power=30, ls=100.0, snr=500.0):
+    """PILCO's ``hypCurb`` hyper-prior carried over to the CP (autograd-friendly).
+
+    ``sum_{i,r,d} ((log ell_ird - log std_x_d) / log ls)^p + sum_i ((log sf_i - log sn_i) /
+    log snr)^p`` with the effective length-scales ``ell_ird = sqrt(Lambda_u_rd + 2 Lambda_ird)``
+    of output ``i``'s auto-covariance, ``sf_i^2 = k_ii(x, x)`` and ``sn_i^2`` the noise: a soft
+    wall keeping length-scales within about ``ls`` times the input std and the signal-to-noise
+    ratio below about ``snr``, so ``K + Sigma_eps`` stays well conditioned on noise-free data.
+    """
+    params = unpack_params(theta, E, R, D)
+    lam_u = anp.exp(params["log_lambda_u"])
+    lam_s = anp.exp(params["log_lambda_smooth"])
+    log_ell = 0.5 * anp.log(lam_u[None] + 2.0 * lam_s)                  # [E, R, D]
+    pen = anp.sum(((log_ell - log_std_x) / np.log(ls)) ** power)
+    log_sf = 0.5 * anp.log(anp.diag(cp_prior_cov(params)))             # [E]
+    log_sn = 0.5 * params["log_noise"]
+    return pen + anp.sum(((log_sf - log_sn) / np.log(snr)) ** power)
 
 
 def _inv_sym(Mat):
@@ -208,7 +231,8 @@ def cp_moments_reference(m, S, X, beta, W, params):
 
     ``beta [E, N]`` is ``(K + Sigma_eps)^-1 vec(Y)`` reshaped, ``W [N, N, E, E]`` holds
     ``W[p, q, l, k] = (beta beta^T - (K + Sigma_eps)^-1)[(l, p), (k, q)]`` (this layout makes the
-    contraction with ``Q`` a plain matrix product; see :func:`w_matrix`). Returns ``(M [E], Cov [E, E], C [D, E])``:
+    contraction with ``Q`` a plain matrix product; see :func:`w_matrix`).
+    Returns ``(M [E], Cov [E, E], C [D, E])``:
     mean and covariance of the latent ``g(x)`` (cross-output terms included) and
     ``C = Cov[x, g(x)]``. Written with ``autograd.numpy``: differentiable w.r.t. ``m``, ``S``.
 
@@ -296,7 +320,8 @@ def cp_moments(m, S, X, beta, W, params):
 
     ``beta [E, N]`` is ``(K + Sigma_eps)^-1 vec(Y)`` reshaped, ``W [N, N, E, E]`` holds
     ``W[p, q, l, k] = (beta beta^T - (K + Sigma_eps)^-1)[(l, p), (k, q)]`` (this layout makes the
-    contraction with ``Q`` a plain matrix product; see :func:`w_matrix`). Returns ``(M [E], Cov [E, E], C [D, E])``:
+    contraction with ``Q`` a plain matrix product; see :func:`w_matrix`).
+    Returns ``(M [E], Cov [E, E], C [D, E])``:
     mean and covariance of the latent ``g(x)`` (cross-output terms included) and
     ``C = Cov[x, g(x)]``. Written with ``autograd.numpy``: differentiable w.r.t. ``m``, ``S``.
 
@@ -374,6 +399,11 @@ class ConvolutionProcessModel(DynamicsModel):
         L-BFGS-B iterations per run.
     noise_floor : float
         Lower bound of every noise variance, as a fraction of that output's sample variance.
+    snr_penalty : bool
+        Add PILCO's hyper-prior penalty (:func:`cp_hyper_penalty`: length-scales within about
+        100x the input std, signal-to-noise ratio below about 500) to the negative log
+        marginal likelihood, as ``GPModel`` does. Without it, noise-free simulator data drive
+        the noise to its floor and the moment computation loses all precision.
     seed : int or None
         Seed of the generator used when ``fit`` is given no ``rng``.
     """
@@ -381,7 +411,8 @@ class ConvolutionProcessModel(DynamicsModel):
     name = "cp"
 
     def __init__(self, n_latent: int = 1, n_restarts: int = 2, max_points: int | None = 400,
-                 max_iter: int = 300, noise_floor: float = 1e-6, seed: int | None = None):
+                 max_iter: int = 300, noise_floor: float = 1e-6, snr_penalty: bool = True,
+                 seed: int | None = None):
         super().__init__()
         self.n_latent = _check_int(n_latent, "n_latent", 1)
         self.n_restarts = _check_int(n_restarts, "n_restarts", 0)
@@ -391,6 +422,9 @@ class ConvolutionProcessModel(DynamicsModel):
                 or not np.isfinite(noise_floor) or noise_floor <= 0:
             raise ValueError(f"noise_floor must be a positive finite number, got {noise_floor!r}")
         self.noise_floor = float(noise_floor)
+        if not isinstance(snr_penalty, (bool, np.bool_)):
+            raise TypeError(f"snr_penalty must be a bool, got {type(snr_penalty).__name__}")
+        self.snr_penalty = bool(snr_penalty)
         self.seed = None if seed is None else _check_int(seed, "seed", 0)
         self._params = None
         self._X = self._Y = None
@@ -509,9 +543,15 @@ class ConvolutionProcessModel(DynamicsModel):
         init, bounds, lo, hi = self._init_and_bounds(X, Y)
         esc = {"n": 0}
 
+        log_std_x = np.log(np.sqrt(np.maximum(np.var(X, axis=0), 1e-8)))
+        penalty_vg = value_and_grad(cp_hyper_penalty)
+
         def objective(theta):
             try:
                 nll, g, n_esc = _nll_and_grad(theta, X, y, E, R, D)
+                if self.snr_penalty:
+                    pv, pg = penalty_vg(theta, log_std_x, E, R, D)
+                    nll, g = nll + float(pv), g + np.asarray(pg, dtype=float)
             except FactorizationError:
                 return 1e25, np.zeros_like(theta)
             esc["n"] += n_esc
@@ -542,8 +582,10 @@ class ConvolutionProcessModel(DynamicsModel):
         self.fit_info = {
             "log_marginal_likelihood": -self._nll, "neg_log_marginal_likelihood": self._nll,
             "n_points": int(N), "n_points_total": int(n_total), "subsampled": bool(subsampled),
+            "objective": best[0], "penalty": best[0] - self._nll,
             "n_runs": len(runs), "best_run": int(best[2]),
-            "run_nll": [r["nll"] for r in runs], "run_iterations": [r["n_iter"] for r in runs],
+            "run_objective": [r["nll"] for r in runs],
+            "run_iterations": [r["n_iter"] for r in runs],
             "run_success": [r["success"] for r in runs],
             "jitter_escalations": int(esc["n"] + self._n_escalations), "jitter": self._jitter,
             "fit_time_s": time.perf_counter() - t0,
@@ -615,7 +657,8 @@ class ConvolutionProcessModel(DynamicsModel):
         return mean, np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0).copy()
 
     def predict_latent(self, Z):
-        """Posterior of the latent functions ``u_r(Z)`` (eq. 2.36): ``(mean [N, R], var [N, R])``."""
+        """Posterior of the latent functions ``u_r(Z)`` (eq. 2.36): ``(mean [N, R], var [N, R])``.
+        """
         Zs = self._check_X(Z)
         p = self._params
         E, N, Ns, R = self._Y.shape[1], self._X.shape[0], Zs.shape[0], self.n_latent
@@ -645,7 +688,8 @@ class ConvolutionProcessModel(DynamicsModel):
     def get_config(self) -> dict:
         return {"n_latent": self.n_latent, "n_restarts": self.n_restarts,
                 "max_points": self.max_points, "max_iter": self.max_iter,
-                "noise_floor": self.noise_floor, "seed": self.seed}
+                "noise_floor": self.noise_floor, "snr_penalty": self.snr_penalty,
+                "seed": self.seed}
 
     def get_arrays(self) -> dict:
         self._require_fitted()
