@@ -22,6 +22,7 @@ import autograd
 import autograd.numpy as anp
 import numpy as np
 import scipy.optimize
+from threadpoolctl import threadpool_limits
 
 from pilco_agent._validation import check_mean_cov
 from pilco_agent.costs.base import objective
@@ -213,6 +214,13 @@ def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayo
     kept (and set on the policy). A NaN or inf objective is answered with a large value and a
     zero gradient, so the line search backs off instead of crashing; such events are counted.
     """
+    with threadpool_limits(1, "blas"):   # tiny matrices: threads only add contention
+        return _optimize_policy(model, policy, cost, m0, S0, horizon, layout, max_iter,
+                                n_restarts, exploration, discount, rng, init_kwargs)
+
+
+def _optimize_policy(model, policy, cost, m0, S0, horizon, layout, max_iter, n_restarts,
+                     exploration, discount, rng, init_kwargs):
     t0 = time.perf_counter()
     rng = np.random.default_rng() if rng is None else rng
     value_and_grad = autograd.value_and_grad(expected_return)
