@@ -47,6 +47,10 @@ With ``beta = (K + Sigma_eps)^-1 vec(Y)`` (``beta[l, p]``), ``eta_p = X_p - m`` 
 * input-output covariance (not in the thesis; same Gaussian-product algebra as eq. 2.32):
   ``C[:, i] = Cov[x, g_i(x)] = S sum_{l,r,p} beta_lp P_ilrp (A_ilr + S)^-1 eta_p``.
 
+Fitting maximises the marginal likelihood plus (``snr_penalty=True``, the default) PILCO's
+``hypCurb`` hyper-prior on length-scales and signal-to-noise ratios (:func:`cp_hyper_penalty`),
+which keeps ``K + Sigma_eps`` conditioned on noise-free simulator data.
+
 Costs: fitting is ``O((N E)^3)`` per marginal-likelihood evaluation, so the training set is
 capped at ``max_points`` (a random subset, with a warning); ``predict_moments`` is
 ``O((E^2 R)^2 N^2 D)``.
@@ -69,7 +73,7 @@ from pilco_agent.linalg import FactorizationError, cho_solve, robust_cholesky
 from pilco_agent.models.base import DynamicsModel
 
 __all__ = ["ConvolutionProcessModel", "cp_kernel", "cp_prior_cov", "cp_moments",
-           "cp_moments_reference", "w_matrix",
+           "cp_moments_reference", "cp_hyper_penalty", "w_matrix",
            "cp_neg_log_marginal_likelihood", "PARAM_NAMES"]
 
 #: raw (unconstrained) hyper-parameters, in the order they are packed into a flat vector
