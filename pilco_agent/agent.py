@@ -444,11 +444,19 @@ class PilcoAgent:
         return record
 
     def _policy_init_kwargs(self) -> dict:
-        """Where RBF centres are drawn: the policy-input distribution of the visited states."""
-        P = self.layout.policy_point(self.states)
-        m = P.mean(axis=0)
-        S = np.cov(P.T).reshape(P.shape[1], P.shape[1]) + 1e-6 * np.eye(P.shape[1])
-        return {"m": m, "S": S}
+        """Where RBF centres are drawn: states around the visited ones, with every angle
+        uniform on the circle (so that basis functions exist near the target too), mapped to
+        policy inputs; other dimensions ``~ N(mean, (2 std)^2)`` of the visited states.
+        Policies other than RBF take no initialisation settings."""
+        if not isinstance(self.policy, RBFPolicy):
+            return {}
+        rng = np.random.default_rng(self.seed if isinstance(self.seed, int) else 0)
+        n = 1000
+        mean, std = self.states.mean(axis=0), self.states.std(axis=0) + 1e-3
+        pool = mean + 2 * std * rng.standard_normal((n, self.layout.state_dim))
+        for a in self.layout.angle_dims:
+            pool[:, a] = rng.uniform(-np.pi, np.pi, n)
+        return {"centres": self.layout.policy_point(pool)}
 
     def _initialize_policy(self) -> None:
         self.policy.initialize(self.rng, **self._policy_init_kwargs())

@@ -99,3 +99,21 @@ def test_gradients_against_finite_differences():
 
     theta = np.concatenate([m0, L.ravel()])
     assert_grad_close(autograd.grad(scalar)(theta), central_fd(scalar, theta))
+
+
+def test_trig_primitive_gradient_matches_autograd_on_the_plain_formulas():
+    from pilco_agent.moments import _trig_second_moments, _trig_second_moments_reference
+    rng = np.random.default_rng(7)
+    m = rng.normal(size=3)
+    S = random_cov(rng, 3, 0.7)
+    w = [rng.normal(size=s) for s in [(3,), (3,), (3, 3), (3, 3), (3, 3)]]
+
+    def scalar(fn):
+        return lambda m, S: sum(anp.sum(wi * oi) for wi, oi in zip(w, fn(m, S)))
+
+    for arg in (0, 1):
+        g_fast = autograd.grad(scalar(_trig_second_moments), arg)(m, S)
+        g_ref = autograd.grad(scalar(_trig_second_moments_reference), arg)(m, S)
+        np.testing.assert_allclose(g_fast, g_ref, rtol=1e-10, atol=1e-12)
+    for a, b in zip(_trig_second_moments(m, S), _trig_second_moments_reference(m, S)):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)

@@ -43,13 +43,18 @@ class RBFPolicy(Policy):
     def pack(self, Z, y, log_ell) -> np.ndarray:
         return np.concatenate([np.ravel(Z), np.ravel(y), np.ravel(log_ell)])
 
-    def initialize(self, rng, m=None, S=None, target_std: float = 0.1) -> None:
-        """Centres ``~ N(m, S)`` (default ``N(0, I)``), targets ``~ N(0, target_std^2)``,
-        length-scales 1 (PILCO's initialisation)."""
+    def initialize(self, rng, m=None, S=None, target_std: float = 0.1, centres=None) -> None:
+        """Centres ``~ N(m, S)`` (default ``N(0, I)``) or drawn from the rows of ``centres``
+        (a pool of candidate inputs ``[n, P]``), targets ``~ N(0, target_std^2)``,
+        length-scales 1."""
         P = self.input_dim
-        m = np.zeros(P) if m is None else np.asarray(m, float)
-        S = np.eye(P) if S is None else np.asarray(S, float)
-        Z = rng.multivariate_normal(m, S, size=self.n_basis, method="eigh")
+        if centres is not None:
+            pool = np.asarray(centres, float).reshape(-1, P)
+            Z = pool[rng.choice(len(pool), self.n_basis, replace=len(pool) < self.n_basis)]
+        else:
+            m = np.zeros(P) if m is None else np.asarray(m, float)
+            S = np.eye(P) if S is None else np.asarray(S, float)
+            Z = rng.multivariate_normal(m, S, size=self.n_basis, method="eigh")
         y = target_std * rng.standard_normal((self.action_dim, self.n_basis))
         self.set_params(self.pack(Z, y, np.zeros((self.action_dim, P))))
 
