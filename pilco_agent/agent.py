@@ -127,6 +127,13 @@ class PilcoAgent:
         self.rng = np.random.default_rng(seed)
         self.verbose = int(verbose)
         self.logger = Logger(self.verbose)
+        if self.verbose >= 2 and not any(getattr(h, "_pilco_agent", False)
+                                         for h in logger.handlers):
+            handler = logging.StreamHandler()
+            handler._pilco_agent = True
+            handler.setFormatter(logging.Formatter("[pilco_agent] %(levelname)s: %(message)s"))
+            logger.addHandler(handler)
+            logger.setLevel(logging.INFO)
         # learned state
         self.env = None
         self.layout: StateLayout | None = None
@@ -247,9 +254,13 @@ class PilcoAgent:
         return cls(P, U, u_max, **self.policy_kwargs)
 
     def _new_model(self) -> DynamicsModel:
+        """A fresh model each iteration (the thesis re-initialises), except for a model
+        instance given by the user or a model asking for warm starts (``warm_start=True``)."""
         d = self.dynamics_spec
         if isinstance(d, DynamicsModel):
             return d
+        if self.model is not None and getattr(self.model, "warm_start", False):
+            return self.model
         cls = dynamics_class(d) if isinstance(d, str) else d
         return cls(**self.dynamics_kwargs)
 

@@ -1,4 +1,7 @@
 """Dynamics models behind one interface (see :mod:`pilco_agent.models.base`)."""
 from pilco_agent.models.base import DynamicsModel, NotFittedError
+from pilco_agent.models.convolution import ConvolutionProcessModel
+from pilco_agent.models.gp import GPModel
+from pilco_agent.models.pbp import PBPModel
 
-__all__ = ["DynamicsModel", "NotFittedError"]
+__all__ = ["DynamicsModel", "NotFittedError", "GPModel", "PBPModel", "ConvolutionProcessModel"]
