@@ -229,8 +229,9 @@ def _optimize_policy(model, policy, cost, m0, S0, horizon, layout, max_iter, n_r
     def fun(x):
         state["nfev"] += 1
         try:
-            f, g = value_and_grad(x, model, policy, cost, m0, S0, horizon, layout,
-                                  exploration, discount)
+            with np.errstate(all="ignore"):   # overflow at wild trial points is handled below
+                f, g = value_and_grad(x, model, policy, cost, m0, S0, horizon, layout,
+                                      exploration, discount)
             f, g = float(f), np.asarray(g, dtype=float)
         except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
             logger.debug("objective failed at a trial point (%s); backing off", exc)
