@@ -1,27 +1,41 @@
 """Exact moments of trigonometric functions of Gaussian vectors.
 
-Pure functions written with ``autograd.numpy`` so the whole propagation stays differentiable.
-
 Two uses:
 
 * :func:`angle_features` -- PILCO's ``gTrig``: for ``x ~ N(m, S)`` and angle dimensions ``A``,
   the mean and covariance of the feature vector ``z = [x, sin(x_A), cos(x_A)]`` (all sines, then
   all cosines) and ``Cov[x, z]``. The moments are exact; the caller treats ``z`` as Gaussian.
 * :func:`squash_sin` -- the control squashing ``u = u_max * sin(a)`` for ``a ~ N(mu, S)``
-  (thesis appendix A), with ``Cov[a, u]``.
+  (thesis appendix A), with ``Cov[a, u]``; :func:`sin_gain` the Stein factor that maps
+  ``Cov[x, a]`` to ``Cov[x, u]``.
 
 Both rest on one identity: for jointly Gaussian ``a, b``,
 ``E[cos(a +- b)] = exp(-Var[a +- b] / 2) cos(E[a +- b])`` (and the same with ``sin``), from which
 ``E[sin a sin b] = (E cos(a-b) - E cos(a+b)) / 2`` and friends follow. Cross-covariances use
 Stein's lemma: ``Cov[x, h(a)] = Cov[x, a] E[h'(a)]``.
+
+Implementation: each public function is one ``autograd`` primitive (numpy forward, hand-written
+vector-Jacobian product), so a rollout records one graph node per call instead of dozens. The
+numpy kernels (``_af_forward``/``_af_backward``, ``_squash_forward``/``_squash_backward``) are
+also chained by hand in :mod:`pilco_agent.propagation`. The plain ``autograd.numpy`` statements
+of the same formulas are kept as ``*_reference`` functions: they are the oracles of the VJP
+tests (``tests/test_fast_vjp.py``). The VJPs are first order (no Hessians through them).
 """
 from __future__ import annotations
 
 import autograd.numpy as anp
 import numpy as np
-from autograd.extend import defvjp, primitive
+from autograd.extend import defvjp, defvjp_argnums, primitive
 
 
+def _is_boxed(*values) -> bool:
+    """True if any value is an autograd box (traced)."""
+    return any(type(v).__module__.startswith("autograd") for v in values)
+
+
+# ---------------------------------------------------------------------------------------------
+# second moments of sin/cos of a Gaussian vector
+# ---------------------------------------------------------------------------------------------
 def _trig_terms(m, S):
     """The four pairwise terms ``e- cos m-, e+ cos m+, e+ sin m+, e- sin m-`` [K, K] and the
     single means ``Es, Ec`` [K] (``e+- = exp(-Var[a_i +- a_j] / 2)``, ``m+- = m_i +- m_j``)."""
@@ -38,41 +52,57 @@ def _trig_terms(m, S):
     return A, B, Cp, Dm, ed * np.sin(m), ed * np.cos(m)
 
 
-@primitive
-def _trig_flat(m, S):
-    """``[Es, Ec, vec Css, vec Ccc, vec Csc]`` for ``a ~ N(m [K], S [K, K])`` (see below)."""
-    A, B, Cp, Dm, Es, Ec = _trig_terms(m, S)
+def _trig_backward(terms, gEs, gEc, gCss=None, gCcc=None, gCsc=None):
+    """Reverse mode of ``(Es, Ec, Css, Ccc, Csc)`` w.r.t. ``(m, S)`` given ``_trig_terms``;
+    ``None`` means a zero cotangent. Returns ``(gm [K], gS [K, K])``."""
+    A, B, Cp, Dm, Es, Ec = terms
+    K = Es.shape[0]
+    zero = np.zeros((K, K))
+    gCss = zero if gCss is None else gCss
+    gCcc = zero if gCcc is None else gCcc
+    gCsc = zero if gCsc is None else gCsc
+    gEs = gEs - (gCss + gCss.T) @ Es - gCsc @ Ec
+    gEc = gEc - (gCcc + gCcc.T) @ Ec - gCsc.T @ Es
+    gA, gB = 0.5 * (gCss + gCcc), 0.5 * (gCcc - gCss)
+    gCp = gDm = 0.5 * gCsc
+    gv_minus = -0.5 * (gA * A + gDm * Dm)
+    gv_plus = -0.5 * (gB * B + gCp * Cp)
+    gm_minus = -gA * Dm + gDm * A
+    gm_plus = -gB * Cp + gCp * B
+    gd = (gv_minus.sum(1) + gv_minus.sum(0) + gv_plus.sum(1) + gv_plus.sum(0)
+          - 0.5 * (gEs * Es + gEc * Ec))
+    gm = (gm_minus.sum(1) - gm_minus.sum(0) + gm_plus.sum(1) + gm_plus.sum(0)
+          + gEs * Ec - gEc * Es)
+    gS = 2 * (gv_plus - gv_minus) + np.diag(gd)
+    return gm, gS
+
+
+def _trig_covariances(terms):
+    A, B, Cp, Dm, Es, Ec = terms
     Css = 0.5 * (A - B) - np.outer(Es, Es)
     Ccc = 0.5 * (A + B) - np.outer(Ec, Ec)
     Csc = 0.5 * (Cp + Dm) - np.outer(Es, Ec)
-    return np.concatenate([Es, Ec, Css.ravel(), Ccc.ravel(), Csc.ravel()])
+    return Css, Ccc, Csc
+
+
+@primitive
+def _trig_flat(m, S):
+    """``[Es, Ec, vec Css, vec Ccc, vec Csc]`` for ``a ~ N(m [K], S [K, K])`` (see below)."""
+    terms = _trig_terms(m, S)
+    Css, Ccc, Csc = _trig_covariances(terms)
+    return np.concatenate([terms[4], terms[5], Css.ravel(), Ccc.ravel(), Csc.ravel()])
 
 
 def _trig_flat_vjp(ans, m, S):
-    """Hand-written reverse mode of :func:`_trig_flat` (checked against autograd on the
-    plain formulas in tests/test_moments.py)."""
+    """Hand-written reverse mode of :func:`_trig_flat`."""
     K = m.shape[0]
-    A, B, Cp, Dm, Es, Ec = _trig_terms(m, S)
+    terms = _trig_terms(m, S)
 
     def vjp_parts(g):
-        gEs, gEc = g[:K].copy(), g[K:2 * K].copy()
-        gCss = g[2 * K:2 * K + K * K].reshape(K, K)
-        gCcc = g[2 * K + K * K:2 * K + 2 * K * K].reshape(K, K)
-        gCsc = g[2 * K + 2 * K * K:].reshape(K, K)
-        gEs -= (gCss + gCss.T) @ Es + gCsc @ Ec
-        gEc -= (gCcc + gCcc.T) @ Ec + gCsc.T @ Es
-        gA, gB = 0.5 * (gCss + gCcc), 0.5 * (gCcc - gCss)
-        gCp = gDm = 0.5 * gCsc
-        gv_minus = -0.5 * (gA * A + gDm * Dm)
-        gv_plus = -0.5 * (gB * B + gCp * Cp)
-        gm_minus = -gA * Dm + gDm * A
-        gm_plus = -gB * Cp + gCp * B
-        gd = (gv_minus.sum(1) + gv_minus.sum(0) + gv_plus.sum(1) + gv_plus.sum(0)
-              - 0.5 * (gEs * Es + gEc * Ec))
-        gm = (gm_minus.sum(1) - gm_minus.sum(0) + gm_plus.sum(1) + gm_plus.sum(0)
-              + gEs * Ec - gEc * Es)
-        gS = 2 * (gv_plus - gv_minus) + np.diag(gd)
-        return gm, gS
+        return _trig_backward(terms, g[:K], g[K:2 * K],
+                              g[2 * K:2 * K + K * K].reshape(K, K),
+                              g[2 * K + K * K:2 * K + 2 * K * K].reshape(K, K),
+                              g[2 * K + 2 * K * K:].reshape(K, K))
 
     return vjp_parts
 
@@ -86,7 +116,7 @@ def _trig_second_moments(m, S):
 
     Returns ``(Es [K], Ec [K], Css [K, K], Ccc [K, K], Csc [K, K])`` with
     ``Csc[i, j] = Cov[sin a_i, cos a_j]``. One autograd primitive with a hand-written
-    vector-Jacobian product (the rollout calls it twice per step).
+    vector-Jacobian product.
     """
     K = anp.shape(m)[0]
     flat = _trig_flat(m, S)
@@ -113,25 +143,120 @@ def _trig_second_moments_reference(m, S):
             Esc - anp.outer(Es, Ec))
 
 
+# ---------------------------------------------------------------------------------------------
+# angle features (gTrig)
+# ---------------------------------------------------------------------------------------------
+def _af_forward(m, S, A):
+    """Numpy kernel of :func:`angle_features` for ``A`` a non-empty list of indices.
+
+    Returns ``(mz, Sz, Cxz, cache)``; ``cache`` feeds :func:`_af_backward`.
+    """
+    mA = m[A]
+    SA = S[A][:, A]
+    terms = _trig_terms(mA, SA)
+    Es, Ec = terms[4], terms[5]
+    Css, Ccc, Csc = _trig_covariances(terms)
+    SxA = S[:, A]                                   # Cov[x, x_A]   [D, K]
+    Cx_sin = SxA * Ec[None, :]                      # Stein: E[d sin / da] = E[cos]
+    Cx_cos = -SxA * Es[None, :]
+    Cxz = np.concatenate([S, Cx_sin, Cx_cos], axis=1)
+    mz = np.concatenate([m, Es, Ec])
+    row_sin = np.concatenate([Cx_sin.T, Css, Csc], axis=1)
+    row_cos = np.concatenate([Cx_cos.T, Csc.T, Ccc], axis=1)
+    Sz = np.concatenate([Cxz, row_sin, row_cos], axis=0)
+    return mz, Sz, Cxz, (A, terms, SxA)
+
+
+def _af_backward(cache, gmz, gSz, gCxz=None):
+    """Reverse mode of :func:`_af_forward`: cotangents of ``(mz, Sz, Cxz)`` (``gCxz`` may be
+    ``None``) -> ``(gm [D], gS [D, D])``."""
+    A, terms, SxA = cache
+    D, K = SxA.shape
+    Es, Ec = terms[4], terms[5]
+    s, c = slice(D, D + K), slice(D + K, D + 2 * K)
+    gm = gmz[:D].copy()
+    gS = gSz[:D, :D].copy()
+    gCx_sin = gSz[:D, s] + gSz[s, :D].T
+    gCx_cos = gSz[:D, c] + gSz[c, :D].T
+    if gCxz is not None:
+        gS += gCxz[:, :D]
+        gCx_sin = gCx_sin + gCxz[:, s]
+        gCx_cos = gCx_cos + gCxz[:, c]
+    gEs = gmz[s] - np.sum(gCx_cos * SxA, axis=0)
+    gEc = gmz[c] + np.sum(gCx_sin * SxA, axis=0)
+    gSxA = gCx_sin * Ec[None, :] - gCx_cos * Es[None, :]
+    gmA, gSA = _trig_backward(terms, gEs, gEc, gSz[s, s], gSz[c, c], gSz[s, c] + gSz[c, s].T)
+    np.add.at(gS, (slice(None), A), gSxA)
+    np.add.at(gm, A, gmA)
+    np.add.at(gS, (np.asarray(A)[:, None], np.asarray(A)[None, :]), gSA)
+    return gm, gS
+
+
+_PENDING: dict = {}
+
+
+@primitive
+def _af_flat(m, S, A):
+    """``[mz, vec Sz, vec Cxz]`` (only called on traced inputs; keeps its cache)."""
+    mz, Sz, Cxz, cache = _af_forward(m, S, A)
+    flat = np.concatenate([mz, Sz.ravel(), Cxz.ravel()])
+    _PENDING[id(flat)] = cache
+    return flat
+
+
+def _af_flat_vjp(argnums, ans, args, kwargs):
+    m, S, A = args
+    cache = _PENDING.pop(id(ans), None)
+    if cache is None:
+        cache = _af_forward(m, S, A)[3]
+    D = m.shape[0]
+    F = D + 2 * len(A)
+
+    def vjp(g):
+        gm, gS = _af_backward(cache, g[:F], g[F:F + F * F].reshape(F, F),
+                              g[F + F * F:].reshape(D, F))
+        return tuple({0: gm, 1: gS}[i] for i in argnums)
+
+    return vjp
+
+
+defvjp_argnums(_af_flat, _af_flat_vjp)
+
+
 def angle_features(m, S, angle_dims):
     """Moments of ``z = [x, sin(x_A), cos(x_A)]`` for ``x ~ N(m [D], S [D, D])``.
 
     ``angle_dims`` is a sequence of indices ``A`` (length ``K``; may be empty). Returns
     ``(mz [D + 2K], Sz [D + 2K, D + 2K], Cxz [D, D + 2K])`` with ``Cxz = Cov[x, z]``.
+    Differentiable by autograd (one primitive with a hand-written VJP).
     """
+    A = [int(a) for a in angle_dims]
+    if not A:
+        return m, S, S
+    if not _is_boxed(m, S):
+        return _af_forward(np.asarray(m, float), np.asarray(S, float), A)[:3]
+    D = anp.shape(m)[0]
+    F = D + 2 * len(A)
+    flat = _af_flat(m, S, A)
+    return (flat[:F], anp.reshape(flat[F:F + F * F], (F, F)),
+            anp.reshape(flat[F + F * F:], (D, F)))
+
+
+def angle_features_reference(m, S, angle_dims):
+    """Plain autograd statement of :func:`angle_features` (the test oracle)."""
     A = list(angle_dims)
     if not A:
         return m, S, S
     mA = m[A]
     SA = S[A][:, A]
-    Es, Ec, Css, Ccc, Csc = _trig_second_moments(mA, SA)
-    SxA = S[:, A]                                   # Cov[x, x_A]   [D, K]
-    Cx_sin = SxA * Ec[None, :]                      # Stein: E[d sin / da] = E[cos]
+    Es, Ec, Css, Ccc, Csc = _trig_second_moments_reference(mA, SA)
+    SxA = S[:, A]
+    Cx_sin = SxA * Ec[None, :]
     Cx_cos = -SxA * Es[None, :]
     Cxz = anp.concatenate([S, Cx_sin, Cx_cos], axis=1)
     mz = anp.concatenate([m, Es, Ec])
-    row_sin = anp.concatenate([Cx_sin.T, Css, Csc], axis=1)
-    row_cos = anp.concatenate([Cx_cos.T, Csc.T, Ccc], axis=1)
+    row_sin = anp.concatenate([anp.transpose(Cx_sin), Css, Csc], axis=1)
+    row_cos = anp.concatenate([anp.transpose(Cx_cos), anp.transpose(Csc), Ccc], axis=1)
     Sz = anp.concatenate([Cxz, row_sin, row_cos], axis=0)
     return mz, Sz, Cxz
 
@@ -145,6 +270,80 @@ def angle_features_point(x, angle_dims):
     return anp.concatenate([x, anp.sin(xa), anp.cos(xa)], axis=-1)
 
 
+# ---------------------------------------------------------------------------------------------
+# sin squashing
+# ---------------------------------------------------------------------------------------------
+def _squash_forward(mu, S, C_in, u_max):
+    """Numpy kernel: ``u = u_max sin(a)``, ``a ~ N(mu [U], S [U, U])``, ``C_in = Cov[x, a]``
+    ``[P, U]`` -> ``(M [U], V [U, U], Cov[x, u] [P, U], cache)``."""
+    terms = _trig_terms(mu, S)
+    A, B, Es = terms[0], terms[1], terms[4]
+    Css = 0.5 * (A - B) - np.outer(Es, Es)
+    M = u_max * Es
+    V = Css * np.outer(u_max, u_max)
+    e = np.exp(-np.diag(S) / 2)
+    gain = u_max * e * np.cos(mu)
+    return M, V, C_in * gain[None, :], (terms, mu, e, gain, C_in, u_max)
+
+
+def _squash_backward(cache, gM, gV, gC):
+    """Reverse mode of :func:`_squash_forward` -> ``(gmu, gS, gC_in)`` (``None`` cotangents
+    are zeros)."""
+    terms, mu, e, gain, C_in, u_max = cache
+    U = mu.shape[0]
+    gEs = np.zeros(U) if gM is None else u_max * gM
+    gCss = None if gV is None else gV * np.outer(u_max, u_max)
+    gmu, gS = _trig_backward(terms, gEs, np.zeros(U), gCss)
+    if gC is None:
+        return gmu, gS, None
+    ggain = np.sum(gC * C_in, axis=0)
+    gmu = gmu - ggain * u_max * e * np.sin(mu)
+    gS[np.diag_indices(U)] -= 0.5 * ggain * gain
+    return gmu, gS, gC * gain[None, :]
+
+
+@primitive
+def _squash_flat(mu, S, C_in, u_max):
+    """``[M, vec V, vec Cov[x, u]]`` (traced calls only; keeps its cache)."""
+    M, V, C, cache = _squash_forward(mu, S, C_in, u_max)
+    flat = np.concatenate([M, V.ravel(), C.ravel()])
+    _PENDING[id(flat)] = cache
+    return flat
+
+
+def _squash_flat_vjp(argnums, ans, args, kwargs):
+    mu, S, C_in, u_max = args
+    cache = _PENDING.pop(id(ans), None)
+    if cache is None:
+        cache = _squash_forward(mu, S, C_in, u_max)[3]
+    U, P = mu.shape[0], C_in.shape[0]
+
+    def vjp(g):
+        grads = _squash_backward(cache, g[:U], g[U:U + U * U].reshape(U, U),
+                                 g[U + U * U:].reshape(P, U))
+        return tuple(grads[i] for i in argnums)
+
+    return vjp
+
+
+defvjp_argnums(_squash_flat, _squash_flat_vjp)
+
+
+def squash_moments(mu, S, C_in, u_max):
+    """``(M, V, Cov[x, u])`` of ``u = u_max sin(a)`` for ``a ~ N(mu, S)`` and
+    ``C_in = Cov[x, a]`` [P, U]: :func:`squash_sin` and :func:`sin_gain` in one primitive
+    (``u_max [U]`` a constant)."""
+    U = anp.shape(mu)[0]
+    u_max = np.asarray(u_max, float) * np.ones(U)
+    if not _is_boxed(mu, S, C_in):
+        return _squash_forward(np.asarray(mu, float), np.asarray(S, float),
+                               np.asarray(C_in, float), u_max)[:3]
+    P = anp.shape(C_in)[0]
+    flat = _squash_flat(mu, S, C_in, u_max)
+    return (flat[:U], anp.reshape(flat[U:U + U * U], (U, U)),
+            anp.reshape(flat[U + U * U:], (P, U)))
+
+
 def squash_sin(mu, S, u_max):
     """Moments of ``u = u_max * sin(a)`` for ``a ~ N(mu [U], S [U, U])``; ``u_max [U]``.
 
@@ -152,14 +351,50 @@ def squash_sin(mu, S, u_max):
     ``[-u_max, u_max]``. For any ``x`` jointly Gaussian with ``a``,
     ``Cov[x, u] = Cov[x, a] * sin_gain(mu, S, u_max)`` (column-wise), see :func:`sin_gain`.
     """
+    if _is_boxed(u_max):
+        return squash_sin_reference(mu, S, u_max)
+    return squash_moments(mu, S, S, u_max)
+
+
+def squash_sin_reference(mu, S, u_max):
+    """Plain autograd statement of :func:`squash_sin` (the test oracle)."""
     u_max = anp.asarray(u_max) * anp.ones(anp.shape(mu))
-    Es, _, Css, _, _ = _trig_second_moments(mu, S)
+    Es, _, Css, _, _ = _trig_second_moments_reference(mu, S)
     M = u_max * Es
     V = Css * anp.outer(u_max, u_max)
-    C = S * sin_gain(mu, S, u_max)[None, :]
+    C = S * sin_gain_reference(mu, S, u_max)[None, :]
     return M, V, C
+
+
+@primitive
+def _sin_gain(mu, S, u_max):
+    return u_max * np.exp(-np.diag(S) / 2) * np.cos(mu)
+
+
+def _sin_gain_vjp(argnums, ans, args, kwargs):
+    mu, S, u_max = args
+    e = np.exp(-np.diag(S) / 2)
+
+    def vjp(g):
+        out = {0: -g * u_max * e * np.sin(mu), 1: np.diag(-0.5 * g * ans)}
+        return tuple(out[i] for i in argnums)
+
+    return vjp
+
+
+defvjp_argnums(_sin_gain, _sin_gain_vjp)
 
 
 def sin_gain(mu, S, u_max):
     """``E[d u_j / d a_j] = u_max_j exp(-S_jj / 2) cos(mu_j)`` [U] (Stein's lemma factor)."""
+    if _is_boxed(u_max):
+        return sin_gain_reference(mu, S, u_max)
+    u_max = np.asarray(u_max, float) * np.ones(anp.shape(mu)[0])
+    if not _is_boxed(mu, S):
+        return _sin_gain.fun(np.asarray(mu, float), np.asarray(S, float), u_max)
+    return _sin_gain(mu, S, u_max)
+
+
+def sin_gain_reference(mu, S, u_max):
+    """Plain autograd statement of :func:`sin_gain` (the test oracle)."""
     return u_max * anp.exp(-anp.diag(S) / 2) * anp.cos(mu)

@@ -43,6 +43,13 @@ class Cost(ABC):
     def feature_moments(self, mz, Sz):
         """``(E[c], Var[c])`` for Gaussian features ``z ~ N(mz, Sz)``."""
 
+    def _feature_moments_kernel(self):
+        """``(forward, backward)`` numpy kernels of :meth:`feature_moments` for hand-chained
+        reverse mode (``forward(mz, Sz) -> (E[c], Var[c], cache)``,
+        ``backward(cache, g_mean, g_var) -> (g_mz, g_Sz)``), or ``None`` (the rollout then
+        differentiates :meth:`feature_moments` with autograd)."""
+        return None
+
     @abstractmethod
     def feature_cost(self, z):
         """Cost at feature points ``z [..., F]``."""
@@ -70,6 +77,11 @@ def objective(expected_cost, variance, exploration: float = 0.0):
     if exploration == 0.0:
         return expected_cost
     return expected_cost + exploration * anp.sqrt(anp.maximum(variance, 1e-16))
+
+
+def _is_boxed(*values) -> bool:
+    """True if any value is an autograd box (traced)."""
+    return any(type(v).__module__.startswith("autograd") for v in values)
 
 
 def _check_weights(weights, feature_dim, name):

@@ -2,13 +2,65 @@
 
 For ``z ~ N(mu, S)``, ``r = mu - z_t``: ``E[c] = tr(W S) + r^T W r`` and
 ``Var[c] = 2 tr(W S W S) + 4 r^T W S W r`` (``W`` symmetric).
+
+:meth:`QuadraticCost.feature_moments` is one autograd primitive (numpy forward, hand-written
+VJP); :func:`quadratic_moments_reference` is the plain ``autograd.numpy`` statement (test oracle).
 """
 from __future__ import annotations
 
 import autograd.numpy as anp
 import numpy as np
+from autograd.extend import defvjp_argnums, primitive
 
-from pilco_agent.costs.base import Cost, _check_weights
+from pilco_agent.costs.base import Cost, _check_weights, _is_boxed
+
+
+def quadratic_forward(mz, Sz, target, W):
+    """Numpy kernel: ``(E[c], Var[c], cache)`` for ``z ~ N(mz [F], Sz [F, F])``."""
+    r = mz - target
+    WS = np.dot(W, Sz)
+    Wr = np.dot(W, r)
+    mean = np.trace(WS) + np.dot(r, Wr)
+    var = 2 * np.trace(np.dot(WS, WS)) + 4 * np.dot(Wr, np.dot(Sz, Wr))
+    return mean, var, (r, Sz, W, WS, Wr)
+
+
+def quadratic_backward(cache, g_mean, g_var):
+    """Reverse mode of :func:`quadratic_forward` -> ``(g_mz, g_Sz)`` (``W`` need not be
+    symmetric)."""
+    r, Sz, W, WS, Wr = cache
+    g_r = g_mean * (np.dot(W, r) + np.dot(W.T, r)) + 4 * g_var * np.dot(W.T, np.dot(Sz + Sz.T, Wr))
+    g_S = g_mean * W.T + g_var * (4 * np.dot(WS, W).T + 4 * np.outer(Wr, Wr))
+    return g_r, g_S
+
+
+@primitive
+def _quadratic_flat(mz, Sz, target, W):
+    mean, var, _ = quadratic_forward(mz, Sz, target, W)
+    return np.array([mean, var])
+
+
+def _quadratic_flat_vjp(argnums, ans, args, kwargs):
+    cache = quadratic_forward(*args)[2]
+
+    def vjp(g):
+        grads = quadratic_backward(cache, g[0], g[1])
+        return tuple(grads[i] for i in argnums)
+
+    return vjp
+
+
+defvjp_argnums(_quadratic_flat, _quadratic_flat_vjp)
+
+
+def quadratic_moments_reference(mz, Sz, target, W):
+    """Plain autograd statement of the quadratic cost's feature moments (the test oracle)."""
+    r = mz - target
+    WS = anp.dot(W, Sz)
+    Wr = anp.dot(W, r)
+    mean = anp.trace(WS) + anp.dot(r, Wr)
+    var = 2 * anp.trace(anp.dot(WS, WS)) + 4 * anp.dot(Wr, anp.dot(Sz, Wr))
+    return mean, var
 
 
 class QuadraticCost(Cost):
@@ -28,12 +80,18 @@ class QuadraticCost(Cost):
         self.W = 0.5 * (W + W.T)
 
     def feature_moments(self, mz, Sz):
-        r = mz - self.target_features
-        WS = anp.dot(self.W, Sz)
-        Wr = anp.dot(self.W, r)
-        mean = anp.trace(WS) + anp.dot(r, Wr)
-        var = 2 * anp.trace(anp.dot(WS, WS)) + 4 * anp.dot(Wr, anp.dot(Sz, Wr))
-        return mean, var
+        if not _is_boxed(mz, Sz):
+            mean, var, _ = quadratic_forward(np.asarray(mz, float), np.asarray(Sz, float),
+                                             self.target_features, self.W)
+            return mean, var
+        out = _quadratic_flat(mz, Sz, self.target_features, self.W)
+        return out[0], out[1]
+
+    def _feature_moments_kernel(self):
+        if type(self).feature_moments is not QuadraticCost.feature_moments:
+            return None
+        target, W = self.target_features, self.W
+        return (lambda mz, Sz: quadratic_forward(mz, Sz, target, W)), quadratic_backward
 
     def feature_cost(self, z):
         r = z - self.target_features
