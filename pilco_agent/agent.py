@@ -412,7 +412,8 @@ class PilcoAgent:
                               rng=self.rng, init_kwargs=self._policy_init_kwargs())
         t2 = time.perf_counter()
         m_start, S_start = self.start_distribution()
-        traj = rollout(model, self.policy, self.cost, m_start, S_start, self.horizon, self.layout)
+        traj = rollout(model, self.policy, self.cost, m_start, S_start, self.horizon, self.layout,
+                       context=f"PILCO iteration {self.iteration + 1}")
         J = float(np.sum(traj.cost_mean))
         planned_horizon = self.horizon
         # evaluation (thesis section 3.4)

@@ -31,6 +31,29 @@ from pilco_agent.moments import angle_features, angle_features_point
 logger = logging.getLogger("pilco_agent")
 
 _SOLVE_JITTER = 1e-10
+#: a predicted covariance's smallest eigenvalue may be this much below 0, relative to its largest
+PSD_TOLERANCE = 1e-6
+
+
+class CovarianceError(np.linalg.LinAlgError):
+    """A rollout's predicted state distribution is not finite or its covariance is not
+    positive semi-definite (beyond :data:`PSD_TOLERANCE`)."""
+
+
+def check_state(t: int, m, S, model, context: str = "") -> None:
+    """Raise :class:`CovarianceError` naming the model, ``context`` (e.g. the agent's
+    iteration) and step ``t`` unless ``m [D]`` is finite and ``S [D, D]`` finite and PSD."""
+    where = (f"{context}: " if context else "") + (f"the {type(model).__name__} rollout's "
+                                                   f"predicted state at step {t}")
+    if not (np.all(np.isfinite(m)) and np.all(np.isfinite(S))):
+        raise CovarianceError(f"{where} is not finite (mean {np.asarray(m).tolist()}); the "
+                              f"model's moments broke down")
+    lam = np.linalg.eigvalsh(0.5 * (S + np.transpose(S)))
+    if lam[0] < -PSD_TOLERANCE * max(lam[-1], 0.0) - 1e-12:
+        raise CovarianceError(f"{where} has a covariance that is not positive semi-definite "
+                              f"(eigenvalues {lam[0]:.3g} ... {lam[-1]:.3g}); the model's "
+                              f"predictive covariance is numerically broken (a larger noise "
+                              f"floor or jitter may help)")
 
 
 @dataclass(frozen=True)
@@ -137,16 +160,19 @@ class Trajectory:
     action_covs: np.ndarray = field(default=None)
 
 
-def _steps(params, model, policy, cost, m0, S0, horizon, layout):
+def _steps(params, model, policy, cost, m0, S0, horizon, layout, check=None):
     """Yield ``(m_t, S_t, E[c_t], Var[c_t], mu_u, S_u)`` for ``t = 1..horizon``, computing the
-    angle features of each state once for both the cost and the next step."""
+    angle features of each state once for both the cost and the next step; ``check(t, m, S)``
+    (numpy values only) runs on each new state before anything else uses it."""
     prepared = policy.prepare(policy.get_params() if params is None else params)
     share = tuple(cost.angle_dims) == tuple(layout.angle_dims)
     m, S = m0, S0
     feats = None
-    for _ in range(int(horizon)):
+    for t in range(1, int(horizon) + 1):
         m, S, mu_u, S_u = propagate(m, S, model, policy, layout, prepared=prepared,
                                     features=feats)
+        if check is not None:
+            check(t, m, S)
         if share:
             mz, Sz, _ = angle_features(m, S, layout.angle_dims)
             feats = (mz, Sz)
@@ -157,10 +183,15 @@ def _steps(params, model, policy, cost, m0, S0, horizon, layout):
 
 
 def rollout(model, policy, cost, m0, S0, horizon: int, layout: StateLayout,
-            params=None) -> Trajectory:
-    """Predict ``horizon`` steps from ``x_0 ~ N(m0, S0)`` (numpy values, not differentiated)."""
+            params=None, context: str = "") -> Trajectory:
+    """Predict ``horizon`` steps from ``x_0 ~ N(m0, S0)`` (numpy values, not differentiated).
+
+    Every predicted state is checked (:func:`check_state`): a non-finite mean or covariance or
+    a covariance that is not PSD raises :class:`CovarianceError` naming the model, the step
+    and ``context`` (the agent passes its iteration)."""
     m0, S0 = check_mean_cov(m0, S0, layout.state_dim, "initial state")
-    out = list(_steps(params, model, policy, cost, m0, S0, horizon, layout))
+    out = list(_steps(params, model, policy, cost, m0, S0, horizon, layout,
+                      check=lambda t, m, S: check_state(t, m, S, model, context)))
     U = layout.action_dim
     return Trajectory(np.array([m0] + [o[0] for o in out]),
                       np.array([S0] + [o[1] for o in out]),
