@@ -86,7 +86,7 @@ def _child(tmp_path, mode, ckdir, out, hang_at=0):
 
 
 def _finish(proc, timeout=600):
-    out, err = proc.communicate(timeout=timeout)
+    _, err = proc.communicate(timeout=timeout)
     assert proc.returncode == 0, f"child failed ({proc.returncode}):\n{err[-3000:]}"
 
 
@@ -107,16 +107,12 @@ def _kill_when_hanging(proc, ckdir, timeout=600):
     marker.unlink()
 
 
-_REFERENCE = {}
-
-
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     """The same run with nobody killing it (the child's 'run' mode)."""
     d = tmp_path_factory.mktemp("ref")
     (d / "ck").mkdir()
     proc = _child(d, "run", d / "ck", d / "final.zip")
-    _REFERENCE["proc"] = proc
     _finish(proc)
     return PilcoAgent.load(d / "final.zip")
 
@@ -168,7 +164,7 @@ def make_env(**kw):
     return gym.make("pilco/PendulumODE-v0", **kw)
 
 
-TINY = dict(horizon=8, opt_max_iter=4, dynamics_kwargs={"n_restarts": 0, "max_iter": 30})
+TINY = {"horizon": 8, "opt_max_iter": 4, "dynamics_kwargs": {"n_restarts": 0, "max_iter": 30}}
 
 
 def test_failed_save_leaves_previous_archive_and_no_temp_file(tmp_path, monkeypatch):
@@ -299,5 +295,5 @@ def test_jitter_escalation_is_logged_and_counted(caplog):
         gp = GPModel.from_hyperparameters(X, Y, lengthscales=[[1.0, 1.0]],
                                           signal_variance=[1.0], noise_variance=[0.0])
     assert any("jitter" in r.getMessage() for r in caplog.records)
-    M, V, C = gp.predict_moments(np.zeros(2), 0.1 * np.eye(2))
+    M, V, _ = gp.predict_moments(np.zeros(2), 0.1 * np.eye(2))
     assert np.all(np.isfinite(M)) and np.all(np.isfinite(V))
