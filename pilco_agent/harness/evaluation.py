@@ -1,0 +1,137 @@
+"""The seeded evaluation episodes every agent is measured on, and the training callbacks that
+run them (PILCO after each trial, SB3 every ``eval_every`` steps).
+
+Evaluation goes through stable-baselines3's own loop: a ``DummyVecEnv`` of one ``Monitor``-wrapped
+env, seeded once with ``eval_seed`` (so every agent meets the same sequence of start states),
+and :func:`stable_baselines3.common.evaluation.evaluate_policy` with deterministic actions; its
+per-step callback records ``info["tip_distance"]`` and ``info["cost"]``, from which
+:func:`~pilco_agent.harness.metrics.episode_metrics` computes success, completion time and
+``J``.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pilco_agent.harness.agents import make_env
+from pilco_agent.harness.metrics import episode_metrics, evaluation_summary
+
+
+def evaluate_agent(agent, env_id: str, env_kwargs: dict | None, kind: str, n_episodes: int,
+                   eval_seed: int, dt: float, goal_radius: float = 0.2) -> dict:
+    """Run ``n_episodes`` seeded episodes of ``agent`` (anything with SB3's ``predict``).
+
+    Returns :func:`evaluation_summary` of the episodes plus ``"episodes"`` (one
+    :func:`episode_metrics` dict each) and ``"seconds_eval"``.
+    """
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    if int(n_episodes) < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    t0 = time.perf_counter()
+    vec = DummyVecEnv([lambda: Monitor(make_env(env_id, env_kwargs, kind))])
+    vec.seed(int(eval_seed))
+    current = {"d": [], "c": []}
+    episodes = []
+
+    def on_step(local, _globals):
+        info = local["info"]
+        if "tip_distance" not in info or "cost" not in info:
+            raise ValueError("the evaluation env must report info['tip_distance'] and "
+                             "info['cost'] every step")
+        current["d"].append(float(info["tip_distance"]))
+        current["c"].append(float(info["cost"]))
+        if local["done"]:
+            episodes.append(episode_metrics(current["d"], current["c"], dt, goal_radius))
+            current["d"], current["c"] = [], []
+
+    rewards, _ = evaluate_policy(agent, vec, n_eval_episodes=int(n_episodes), deterministic=True,
+                                 return_episode_rewards=True, callback=on_step)
+    vec.close()
+    if len(episodes) != int(n_episodes):
+        raise RuntimeError(f"expected {n_episodes} evaluation episodes, recorded {len(episodes)}")
+    # Monitor's returns are -J rounded to 6 decimals: a consistency check of the bookkeeping
+    if not np.allclose(-np.asarray(rewards), [e["J"] for e in episodes], atol=1e-4):
+        raise RuntimeError("evaluation bookkeeping mismatch between Monitor returns and costs")
+    out = evaluation_summary(episodes)
+    out["episodes"] = episodes
+    out["seconds_eval"] = time.perf_counter() - t0
+    return out
+
+
+class EvalSchedule:
+    """Runs the evaluation and stores it with the training clock (``timesteps``, ``trials``,
+    ``interaction_seconds``, training wall seconds so far)."""
+
+    def __init__(self, env_id, env_kwargs, kind, n_episodes, eval_seed, dt, goal_radius=0.2):
+        self.args = (env_id, env_kwargs, kind, n_episodes, eval_seed, dt, goal_radius)
+        self.dt = float(dt)
+        self.evaluations: list[dict] = []
+        self.seconds_eval = 0.0
+
+    def __call__(self, agent, timesteps: int, trials: int, train_seconds: float, **extra):
+        ev = evaluate_agent(agent, *self.args)
+        self.seconds_eval += ev["seconds_eval"]
+        ev.update(timesteps=int(timesteps), trials=int(trials),
+                  interaction_seconds=float(timesteps) * self.dt,
+                  seconds_train=float(train_seconds), **extra)
+        self.evaluations.append(ev)
+        return ev
+
+
+def pilco_eval_callback(schedule: EvalSchedule, t_start: float, on_iteration=None):
+    """A PilcoAgent callback evaluating after every trial (``on_iteration(agent, record)`` is
+    called first, e.g. for model snapshots)."""
+    from pilco_agent.callbacks import Callback
+
+    class _EvalAfterTrial(Callback):
+        def on_iteration_end(self, agent, record):
+            if on_iteration is not None:
+                on_iteration(agent, record)
+            train_s = time.perf_counter() - t_start - schedule.seconds_eval
+            schedule(agent, agent.num_timesteps, agent.n_trials, train_s,
+                     iteration=int(agent.iteration))
+            return True
+
+    return _EvalAfterTrial()
+
+
+def sb3_eval_callback(schedule: EvalSchedule, eval_every: int, t_start: float):
+    """An SB3 callback evaluating every ``eval_every`` environment steps and once at the end
+    (if the last step was not an evaluation step). Counts finished training episodes."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    every = int(eval_every)
+    if every < 1:
+        raise ValueError(f"eval_every must be >= 1, got {eval_every}")
+
+    class _EvalEvery(BaseCallback):
+        def __init__(self):
+            super().__init__(verbose=0)
+            self.episodes = 0
+            self.in_progress = False
+            self.last_eval = -1
+
+        def _evaluate(self):
+            train_s = time.perf_counter() - t_start - schedule.seconds_eval
+            # an episode in progress counts as a trial, as a PILCO trial would
+            schedule(self.model, self.num_timesteps, self.episodes + int(self.in_progress),
+                     train_s)
+            self.last_eval = self.num_timesteps
+
+        def _on_step(self) -> bool:
+            dones = np.atleast_1d(self.locals.get("dones", False))
+            self.episodes += int(np.sum(dones))
+            self.in_progress = not bool(dones[-1])
+            if self.num_timesteps % every == 0:
+                self._evaluate()
+            return True
+
+        def _on_training_end(self) -> None:
+            if self.last_eval != self.num_timesteps:
+                self._evaluate()
+
+    return _EvalEvery()

@@ -1,0 +1,365 @@
+"""Experiments: agents x seeds on one environment, run in parallel, one JSON line per run.
+
+    exp = Experiment(agents=[AgentSpec("pilco-gp", n_iterations=10),
+                             AgentSpec("sac", budget=20_000)], seeds=range(5))
+    runs = run_experiment(exp, "results.jsonl")            # joblib processes
+    runs = run_experiment(exp, "results.jsonl", backend="dask", scheduler="tcp://host:8786")
+
+Every run is a pure function of its task (:func:`run_task`): the env, the agent kind and its
+settings, the budget, the evaluation settings and the seed. The seed seeds the agent; the
+evaluation episodes are seeded by ``eval_seed``, the same for every agent and run. A run's
+record is appended to the results file (JSON lines) as soon as it finishes; rerunning skips
+every task whose key is already in the file, so an interrupted sweep loses nothing but the runs
+in flight. The key is ``agent name | seed | hash of everything else in the task``, so changing
+a budget or a setting makes new runs instead of mixing results.
+
+Workers run single-threaded BLAS (threadpoolctl) and single-threaded torch, so parallel runs do
+not oversubscribe the cores and a run gives the same numbers in any process.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from typing import Iterable
+
+import numpy as np
+
+from pilco_agent.harness.agents import build_agent, check_kind, is_pilco, make_env
+
+logger = logging.getLogger("pilco_agent")
+
+DEFAULT_ENV = "pilco/PendulumODE-v0"
+
+
+def is_timing_key(key: str) -> bool:
+    """Run-record keys that measure compute time (they differ between otherwise identical
+    runs): ``wall_seconds``, ``seconds_*`` and the models' ``model_*seconds*``. Interaction
+    seconds are not timing."""
+    return "wall" in key or key.startswith("seconds") or (key.startswith("model_")
+                                                          and "second" in key)
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSpec:
+    """One agent of an experiment.
+
+    ``kind``: one of :data:`~pilco_agent.harness.agents.AGENT_KINDS`; ``kwargs``: overrides of
+    its settings; ``budget``: environment steps (default: the experiment's); ``n_iterations``:
+    PILCO only, learning iterations instead of a step budget; ``eval_every``: SB3 only, steps
+    between evaluations (default: the experiment's); ``name``: label in tables (default: kind).
+    """
+
+    kind: str
+    kwargs: dict = dataclasses.field(default_factory=dict)
+    budget: int | None = None
+    n_iterations: int | None = None
+    eval_every: int | None = None
+    name: str | None = None
+
+    def __post_init__(self):
+        check_kind(self.kind)
+        if self.n_iterations is not None and not is_pilco(self.kind):
+            raise ValueError(f"n_iterations is for PILCO agents only, not {self.kind!r}")
+        for attr in ("budget", "n_iterations", "eval_every"):
+            v = getattr(self, attr)
+            if v is not None and int(v) < 1:
+                raise ValueError(f"{attr} must be >= 1, got {v}")
+
+    @property
+    def label(self) -> str:
+        return self.name or self.kind
+
+
+@dataclasses.dataclass
+class Experiment:
+    """Env, agents, default budget (env steps), evaluation schedule and seeds.
+
+    ``eval_episodes`` seeded episodes (``eval_seed``) per evaluation, PILCO after every trial,
+    SB3 every ``eval_every`` steps; ``diagnostics``: PILCO iterations after which the model is
+    measured on the phase-portrait grid (:mod:`~pilco_agent.harness.diagnostics`; pendulum
+    only), with the full grids kept for the run of the first seed.
+    """
+
+    agents: list
+    seeds: Iterable[int] = (0,)
+    env_id: str = DEFAULT_ENV
+    env_kwargs: dict = dataclasses.field(default_factory=dict)
+    budget: int = 440
+    eval_every: int = 1000
+    eval_episodes: int = 10
+    eval_seed: int = 10_000
+    diagnostics: tuple = ()
+    diagnostics_grid: dict | None = None
+
+    def __post_init__(self):
+        self.agents = [a if isinstance(a, AgentSpec) else AgentSpec(a) for a in self.agents]
+        self.seeds = [int(s) for s in self.seeds]
+        if not self.agents or not self.seeds:
+            raise ValueError("an experiment needs at least one agent and one seed")
+        labels = [a.label for a in self.agents]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"agent labels must be unique, got {labels}")
+        if int(self.eval_episodes) < 1 or int(self.budget) < 1 or int(self.eval_every) < 1:
+            raise ValueError("budget, eval_every and eval_episodes must be >= 1")
+
+    def tasks(self) -> list[dict]:
+        """One JSON-able task per (agent, seed), with its key."""
+        out = []
+        for spec in self.agents:
+            for seed in self.seeds:
+                task = {
+                    "agent": spec.label, "kind": spec.kind, "kwargs": copy.deepcopy(spec.kwargs),
+                    "budget": int(spec.budget or self.budget),
+                    "n_iterations": spec.n_iterations,
+                    "eval_every": int(spec.eval_every or self.eval_every),
+                    "env_id": self.env_id, "env_kwargs": copy.deepcopy(self.env_kwargs),
+                    "eval_episodes": int(self.eval_episodes), "eval_seed": int(self.eval_seed),
+                    "diagnostics": [int(i) for i in self.diagnostics] if is_pilco(spec.kind)
+                    else [],
+                    "diagnostics_grid": self.diagnostics_grid,
+                    "keep_grids": bool(self.diagnostics) and seed == self.seeds[0],
+                }
+                task["config_hash"] = config_hash(task)
+                task["seed"] = int(seed)
+                task["key"] = f"{spec.label}|seed={seed}|{task['config_hash']}"
+                out.append(task)
+        return out
+
+
+def config_hash(task: dict) -> str:
+    """Hash of a task without its seed and key (12 hex digits)."""
+    body = {k: v for k, v in task.items() if k not in ("seed", "key", "config_hash",
+                                                           "keep_grids")}
+    text = json.dumps(body, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer, int)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if x is None or isinstance(x, str):
+        return x
+    return str(x)
+
+
+class _SingleThreaded:
+    """Single-threaded BLAS (threadpoolctl) and torch inside the block; restored after."""
+
+    def __enter__(self):
+        from threadpoolctl import threadpool_limits
+        self._blas = threadpool_limits(limits=1)
+        self._torch = None
+        try:
+            import torch
+            self._torch = torch.get_num_threads()
+            torch.set_num_threads(1)
+        except ImportError:  # pragma: no cover - torch comes with stable-baselines3
+            pass
+        return self
+
+    def __exit__(self, *exc):
+        self._blas.restore_original_limits()
+        if self._torch is not None:
+            import torch
+            torch.set_num_threads(self._torch)
+        return False
+
+
+def run_task(task: dict) -> dict:
+    """Train one agent and evaluate it on the schedule; returns the run's JSON-able record.
+
+    The record holds the task, ``evaluations`` (each: ``timesteps``, ``trials``,
+    ``interaction_seconds``, ``success_rate``, ``J_mean``, ``completion_time``, ``episodes``),
+    ``timesteps``/``interaction_seconds`` of training, ``wall_seconds`` (training plus
+    evaluation), ``history`` (PILCO's per-iteration records) and ``diagnostics``.
+    """
+    with _SingleThreaded():
+        return _run_task(task)
+
+
+def _run_task(task: dict) -> dict:
+    from pilco_agent.harness.evaluation import (EvalSchedule, pilco_eval_callback,
+                                                sb3_eval_callback)
+    t0 = time.perf_counter()
+    kind = task["kind"]
+    env = make_env(task["env_id"], task["env_kwargs"], kind)
+    unwrapped = env.unwrapped
+    spec = unwrapped.pilco_spec() if hasattr(unwrapped, "pilco_spec") else {}
+    dt = float(spec.get("dt", getattr(unwrapped, "dt", 1.0)))
+    goal = float(spec.get("goal_radius", 0.2))
+    schedule = EvalSchedule(task["env_id"], task["env_kwargs"], kind, task["eval_episodes"],
+                            task["eval_seed"], dt, goal)
+    agent = build_agent(kind, env, task["seed"], task["kwargs"])
+    record = {k: v for k, v in task.items()}
+    if is_pilco(kind):
+        snaps = None
+        if task["diagnostics"]:
+            from pilco_agent.harness.diagnostics import ModelSnapshots
+            snaps = ModelSnapshots(env, task["diagnostics"], task["diagnostics_grid"],
+                                   keep_grids=task["keep_grids"])
+        cb = pilco_eval_callback(schedule, t0, snaps)
+        if task["n_iterations"] is not None:
+            agent.learn(n_iterations=task["n_iterations"], callback=cb)
+        else:
+            agent.learn(total_timesteps=task["budget"], callback=cb)
+        record["history"] = agent.history
+        record["timesteps"] = int(agent.num_timesteps)
+        record["trials"] = int(agent.n_trials)
+        record["diagnostics"] = snaps.result() if snaps is not None else None
+    else:
+        cb = sb3_eval_callback(schedule, task["eval_every"], t0)
+        agent.learn(total_timesteps=task["budget"], callback=cb)
+        record["history"] = []
+        record["timesteps"] = int(agent.num_timesteps)
+        record["trials"] = int(cb.episodes + int(cb.in_progress))
+        record["diagnostics"] = None
+    env.close()
+    record["interaction_seconds"] = record["timesteps"] * dt
+    record["dt"] = dt
+    record["evaluations"] = schedule.evaluations
+    record["wall_seconds"] = time.perf_counter() - t0
+    record["seconds_eval"] = schedule.seconds_eval
+    return _jsonable(record)
+
+
+class ResultStore:
+    """A JSON-lines file of run records (one per line), appended and flushed run by run.
+
+    A truncated last line (a sweep killed while writing) is ignored when reading and the run is
+    redone."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+
+    def read(self) -> list[dict]:
+        if not os.path.exists(self.path):
+            return []
+        runs = []
+        with open(self.path) as fh:
+            for n, line in enumerate(fh, 1):
+                line = line.strip()
+                if not line:
+                    continue
+                try:
+                    runs.append(json.loads(line))
+                except json.JSONDecodeError:
+                    logger.warning("%s line %d is not valid JSON (interrupted write?); "
+                                   "ignored, the run will be redone", self.path, n)
+        return runs
+
+    def keys(self) -> set:
+        return {r["key"] for r in self.read() if "key" in r}
+
+    def append(self, record: dict) -> None:
+        folder = os.path.dirname(self.path)
+        if folder:
+            os.makedirs(folder, exist_ok=True)
+        text = json.dumps(record, sort_keys=True)
+        with open(self.path, "a+") as fh:
+            fh.seek(0, os.SEEK_END)
+            if fh.tell() > 0:  # make sure a truncated last line does not swallow this record
+                fh.seek(fh.tell() - 1)
+                if fh.read(1) != "\n":
+                    fh.write("\n")
+            fh.write(text + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def _iter_joblib(tasks, n_jobs):
+    from joblib import Parallel, delayed, parallel_config
+    with parallel_config(backend="loky", inner_max_num_threads=1):
+        yield from Parallel(n_jobs=n_jobs, return_as="generator_unordered")(
+            delayed(run_task)(t) for t in tasks)
+
+
+def _iter_dask(tasks, scheduler=None, client=None):
+    try:
+        from distributed import Client, as_completed
+    except ImportError:  # pragma: no cover
+        raise ValueError("the dask backend needs dask[distributed]: "
+                         "pip install 'pilco-agent[distributed]'") from None
+    own = client is None
+    if own:
+        if scheduler is None:
+            raise ValueError("backend='dask' needs scheduler='tcp://host:port' (or client=)")
+        client = Client(scheduler)
+    try:
+        futures = [client.submit(run_task, t, key=f"pilco-run-{t['key']}", pure=False)
+                   for t in tasks]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        if own:
+            client.close()
+
+
+def run_experiment(experiment: Experiment, path, *, backend: str = "joblib", n_jobs: int = 2,
+                   scheduler: str | None = None, client=None, progress: bool = True,
+                   max_runs: int | None = None) -> list[dict]:
+    """Run every task of ``experiment`` not yet in the results file ``path``; returns all the
+    file's records for this experiment's tasks (finished earlier or now), in task order.
+
+    ``backend``: ``"joblib"`` (``n_jobs`` processes), ``"dask"`` (a distributed cluster at
+    ``scheduler``, or an existing ``client``) or ``"serial"``. ``max_runs`` stops after that
+    many new runs (what an interrupted sweep looks like; used by tests).
+    """
+    if backend not in ("joblib", "dask", "serial"):
+        raise ValueError(f"backend must be 'joblib', 'dask' or 'serial', got {backend!r}")
+    store = ResultStore(path)
+    tasks = experiment.tasks()
+    done = store.keys()
+    todo = [t for t in tasks if t["key"] not in done]
+    if max_runs is not None:
+        todo = todo[:int(max_runs)]
+    if done:
+        logger.info("%d of %d runs already in %s; %d to do", len(tasks) - len(todo), len(tasks),
+                    path, len(todo))
+    if todo:
+        if backend == "serial":
+            results = (run_task(t) for t in todo)
+        elif backend == "joblib":
+            results = _iter_joblib(todo, n_jobs)
+        else:
+            results = _iter_dask(todo, scheduler, client)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=len(todo), desc="runs", unit="run")
+        try:
+            for rec in results:
+                store.append(rec)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"{rec['agent']} seed {rec['seed']}")
+        finally:
+            if bar is not None:
+                bar.close()
+    by_key = {r["key"]: r for r in store.read()}
+    return [by_key[t["key"]] for t in tasks if t["key"] in by_key]
+
+
+def strip_timing(record):
+    """A copy of a run record without the fields that measure time (for comparing runs)."""
+    if isinstance(record, dict):
+        return {k: strip_timing(v) for k, v in record.items() if not is_timing_key(k)}
+    if isinstance(record, list):
+        return [strip_timing(v) for v in record]
+    return record

@@ -1,0 +1,168 @@
+"""Metrics and aggregation of the harness: the one module every table and figure reads.
+
+Per evaluation episode (:func:`episode_metrics`, on the definitions of
+:mod:`pilco_agent.metrics`): success, time of task completion within the episode (first time
+after which the tip stays in the goal region) and cumulative cost ``J``.
+
+Per evaluation (:func:`evaluation_summary`): the fraction of its episodes that succeeded, the
+mean ``J`` and the median completion time of the successful ones. An evaluation *counts as a
+success* when that fraction reaches ``threshold`` (0.5: most of the seeded episodes).
+
+Per run (:func:`run_summary`): the final evaluation's figures, the interaction seconds and the
+trials (training episodes, random ones included) to the first successful evaluation, and the
+wall clock.
+
+Over seeds (:func:`aggregate`): success rate (mean over runs of the final evaluation's success
+fraction), median and quartiles of ``J``, completion time and seconds to the first success
+(those over the runs that have them), and :func:`learning_curve` (success rate and ``J`` against
+seconds of interaction; a run counts with its latest evaluation at or before each time, and as
+a failure before its first evaluation).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from pilco_agent.metrics import GOAL_RADIUS, completion_time, cumulative_cost, is_success
+
+SUCCESS_THRESHOLD = 0.5
+
+
+def episode_metrics(distances, costs, dt: float, goal_radius: float = GOAL_RADIUS) -> dict:
+    """``distances [T]`` (tip to goal after each step), ``costs [T]`` -> ``{"success": bool,
+    "completion_time": float | None, "J": float, "steps": int}``."""
+    d = np.asarray(distances, dtype=float)
+    c = np.asarray(costs, dtype=float)
+    if d.shape != c.shape:
+        raise ValueError(f"distances and costs must have the same shape, got {d.shape} and "
+                         f"{c.shape}")
+    return {"success": is_success(d, dt, goal_radius),
+            "completion_time": completion_time(d, dt, goal_radius),
+            "J": cumulative_cost(c), "steps": int(d.size)}
+
+
+def evaluation_summary(episodes: list[dict]) -> dict:
+    """Episodes from :func:`episode_metrics` -> ``success_rate``, ``J_mean``, ``J_std``,
+    ``completion_time`` (median over the successful episodes, ``None`` if none)."""
+    if not episodes:
+        raise ValueError("episodes must not be empty")
+    ok = [bool(e["success"]) for e in episodes]
+    J = np.array([e["J"] for e in episodes], dtype=float)
+    times = [e["completion_time"] for e in episodes if e["success"]
+             and e["completion_time"] is not None]
+    return {"success_rate": float(np.mean(ok)), "J_mean": float(J.mean()),
+            "J_std": float(J.std()), "completion_time": float(np.median(times)) if times
+            else None, "n_episodes": len(episodes)}
+
+
+def first_success(evaluations: list[dict], threshold: float = SUCCESS_THRESHOLD):
+    """The first evaluation whose success rate reaches ``threshold``, or ``None``."""
+    for ev in evaluations:
+        if ev["success_rate"] >= threshold:
+            return ev
+    return None
+
+
+def run_summary(run: dict, threshold: float = SUCCESS_THRESHOLD) -> dict:
+    """A run record (one JSON line of a sweep) -> its headline figures."""
+    evs = run["evaluations"]
+    final = evs[-1] if evs else None
+    first = first_success(evs, threshold)
+    return {
+        "agent": run["agent"], "seed": run["seed"],
+        "final_success_rate": None if final is None else final["success_rate"],
+        "final_success": None if final is None else final["success_rate"] >= threshold,
+        "final_J": None if final is None else final["J_mean"],
+        "final_completion_time": None if final is None else final["completion_time"],
+        "interaction_seconds": run["interaction_seconds"],
+        "first_success_seconds": None if first is None else first["interaction_seconds"],
+        "trials_to_first_success": None if first is None else first["trials"],
+        "wall_seconds": run["wall_seconds"],
+    }
+
+
+def _quartiles(values) -> dict:
+    v = np.array([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return {"median": None, "q25": None, "q75": None, "mean": None, "n": 0}
+    q25, med, q75 = np.percentile(v, [25, 50, 75])
+    return {"median": float(med), "q25": float(q25), "q75": float(q75),
+            "mean": float(v.mean()), "n": int(v.size)}
+
+
+def aggregate(runs: list[dict], threshold: float = SUCCESS_THRESHOLD) -> dict:
+    """Run records -> ``{agent: figures over its seeds}`` (see the module docstring)."""
+    out = {}
+    for agent in sorted({r["agent"] for r in runs}, key=_agent_order):
+        rs = [run_summary(r, threshold) for r in runs if r["agent"] == agent]
+        rates = [s["final_success_rate"] for s in rs if s["final_success_rate"] is not None]
+        out[agent] = {
+            "n_runs": len(rs),
+            "success_rate": float(np.mean(rates)) if rates else None,
+            "runs_solved": float(np.mean([s["first_success_seconds"] is not None for s in rs])),
+            "J": _quartiles(s["final_J"] for s in rs),
+            "completion_time": _quartiles(s["final_completion_time"] for s in rs),
+            "first_success_seconds": _quartiles(s["first_success_seconds"] for s in rs),
+            "trials_to_first_success": _quartiles(s["trials_to_first_success"] for s in rs),
+            "interaction_seconds": _quartiles(s["interaction_seconds"] for s in rs),
+            "wall_seconds": _quartiles(s["wall_seconds"] for s in rs),
+        }
+    return out
+
+
+def _agent_order(name: str):
+    return (not name.startswith("pilco"), name)
+
+
+def learning_curve(runs: list[dict]) -> dict:
+    """Runs of *one* agent -> ``{"seconds" [K], "success_rate" [K], "J_median" [K],
+    "J_q25" [K], "J_q75" [K]}`` at every time one of the runs was evaluated."""
+    if not runs:
+        raise ValueError("runs must not be empty")
+    times = sorted({ev["interaction_seconds"] for r in runs for ev in r["evaluations"]})
+    rate, med, q25, q75 = [], [], [], []
+    for t in times:
+        ok, J = [], []
+        for r in runs:
+            latest = [ev for ev in r["evaluations"] if ev["interaction_seconds"] <= t]
+            if latest:
+                ok.append(latest[-1]["success_rate"])
+                J.append(latest[-1]["J_mean"])
+            else:
+                ok.append(0.0)
+        rate.append(float(np.mean(ok)))
+        qs = _quartiles(J)
+        med.append(qs["median"]), q25.append(qs["q25"]), q75.append(qs["q75"])
+    return {"seconds": times, "success_rate": rate, "J_median": med, "J_q25": q25,
+            "J_q75": q75}
+
+
+def seconds_to_reach(curve: dict, rate: float):
+    """First time (s of interaction) the curve's success rate reaches ``rate``; ``None`` if
+    never."""
+    for t, r in zip(curve["seconds"], curve["success_rate"]):
+        if r >= rate - 1e-12:
+            return float(t)
+    return None
+
+
+def interaction_ratio(curves: dict, reference: str, rate: float | None = None) -> dict:
+    """For every agent: seconds of interaction to reach ``rate`` (default: the reference's
+    final success rate) and the ratio to the reference's seconds."""
+    ref = curves[reference]
+    target = ref["success_rate"][-1] if rate is None else float(rate)
+    ref_t = seconds_to_reach(ref, target) if target > 0 else None
+    out = {}
+    for name, c in curves.items():
+        t = seconds_to_reach(c, target) if target > 0 else None
+        out[name] = {"target_rate": target, "seconds": t,
+                     "ratio": (t / ref_t) if (t is not None and ref_t) else None}
+    return out
+
+
+def fmt(x, spec: str = ".2f", none: str = "-") -> str:
+    """Format a number for a table (``None``/NaN as ``none``)."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return none
+    return format(x, spec)

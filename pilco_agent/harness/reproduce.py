@@ -1,0 +1,316 @@
+"""The thesis' assessment (chapter 4) by one call: :func:`reproduce` (``pilco-agent reproduce``).
+
+Runs PILCO with each chosen dynamics model for ``iterations`` learning iterations (``P = 10``
+in the thesis) and the chosen SB3 agents for their step budget, ``trials`` seeds each, through
+the harness (:mod:`~pilco_agent.harness.experiment`, resumable results in
+``OUT/results.jsonl``), then writes into ``OUT``:
+
+* ``table_4_1.md``: model error against the true phase portrait at ``u = 0`` after the first
+  and the last iteration (mean and std over the grid per state component, averaged over runs);
+* ``fig_4_1_true_phase_portrait.png``, ``fig_4_2_phase_portraits_P1.png``,
+  ``fig_4_3_phase_errors_P1.png``, ``fig_4_4_phase_portraits_P{P}.png``,
+  ``fig_4_5_phase_errors_P{P}.png`` (the first seed's models);
+* ``logdet_{model}_u{u}.png`` for ``u = 0, -2.5, 1.25``, panels after iterations 1, P/2, P
+  (figures 4.6-4.8 for the GP, 4.9-4.11 for the BNN);
+* ``table_4_2.md``: success rate, completion time, interaction to the first success and
+  cumulative cost per agent, SB3 agents with their interaction budget, and the interaction
+  every agent needed to reach the GP agent's success rate, as a ratio to the GP's;
+* ``cost_trajectories_{model}.png`` (figures 4.12-4.13): first and last predicted cost with
+  2-sigma bands against the real trial;
+* ``learning_curves.png`` and ``report.md`` (everything next to the thesis' numbers).
+"""
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from pilco_agent.harness.experiment import AgentSpec, Experiment, run_experiment
+from pilco_agent.harness.metrics import (aggregate, fmt, interaction_ratio, learning_curve)
+
+MODEL_KINDS = {"gp": ["gp"], "pbp": ["pbp-diagonal", "pbp-full"], "pbp-full": ["pbp-full"],
+               "pbp-diagonal": ["pbp-diagonal"], "cp": ["cp"]}
+SB3_NAMES = ("sac", "td3", "ppo")
+
+#: thesis table 4.1 (x = angular-velocity component, y = angle component; see report)
+THESIS_TABLE_4_1 = {
+    ("GP", 1): (-0.2175, 0.0038, 0.2386, 0.0309),
+    ("GP", 10): (-0.0219, -0.0035, 0.0327, 0.0057),
+    ("BNN", 1): (0.1780, 0.0115, 0.7616, 0.1064),
+    ("BNN", 10): (-0.0828, -0.0116, 0.6141, 0.0935),
+}
+#: thesis table 4.2: success rate, T (s), J
+THESIS_TABLE_4_2 = {"GP": (1.0, 8.19, 15.02), "BNN": (0.74, 24.21, 23.76)}
+THESIS_FIG = {"gp": ("4.6", "4.7", "4.8", "4.12"), "pbp": ("4.9", "4.10", "4.11", "4.13")}
+
+
+def _thesis_name(model: str):
+    return "GP" if model == "gp" else "BNN" if model.startswith("pbp") else None
+
+
+def parse_models(models) -> list[str]:
+    """``"gp,pbp"`` or a list -> PILCO model labels (``pbp`` means both propagations)."""
+    items = models.split(",") if isinstance(models, str) else list(models)
+    out = []
+    for m in (x.strip() for x in items):
+        if not m:
+            continue
+        if m not in MODEL_KINDS:
+            raise ValueError(f"unknown model {m!r}; choose from {sorted(MODEL_KINDS)}")
+        out += [x for x in MODEL_KINDS[m] if x not in out]
+    return out
+
+
+def parse_sb3(names) -> list[str]:
+    items = names.split(",") if isinstance(names, str) else list(names)
+    out = [x.strip() for x in items if x.strip()]
+    for x in out:
+        if x not in SB3_NAMES:
+            raise ValueError(f"unknown SB3 agent {x!r}; choose from {list(SB3_NAMES)}")
+    return out
+
+
+def snapshot_iterations(P: int) -> list[int]:
+    return sorted({1, int(math.ceil(P / 2)), int(P)})
+
+
+def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
+                     sb3_budget=20_000, eval_every=1000, eval_episodes=10, pilco_kwargs=None,
+                     dynamics_kwargs=None, sb3_kwargs=None, first_seed=0, grid=None,
+                     eval_seed=10_000):
+    """The :class:`Experiment` of :func:`reproduce` (see there for the arguments)."""
+    dynamics_kwargs = dict(dynamics_kwargs or {})
+    sb3_kwargs = dict(sb3_kwargs or {})
+    agents = []
+    for label in parse_models(models):
+        kw = dict(pilco_kwargs or {})
+        dk = dict(kw.pop("dynamics_kwargs", {}))
+        for key in ("pbp", label):          # "pbp" settings apply to both propagations
+            if key in dynamics_kwargs and (key == label or label.startswith("pbp")):
+                dk.update(dynamics_kwargs[key])
+        if dk:
+            kw["dynamics_kwargs"] = dk
+        agents.append(AgentSpec(f"pilco-{label}", kw, n_iterations=int(iterations), name=label))
+    for name in parse_sb3(sb3):
+        agents.append(AgentSpec(name, dict(sb3_kwargs.get(name, {})), budget=int(sb3_budget),
+                                eval_every=int(eval_every)))
+    if not agents:
+        raise ValueError("nothing to run: give at least one model or SB3 agent")
+    return Experiment(agents, seeds=range(first_seed, first_seed + int(trials)),
+                      eval_episodes=eval_episodes, eval_every=eval_every, eval_seed=eval_seed,
+                      diagnostics=tuple(snapshot_iterations(iterations)), diagnostics_grid=grid)
+
+
+def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
+              sb3_budget=20_000, eval_every=1000, eval_episodes=10, pilco_kwargs=None,
+              dynamics_kwargs=None, sb3_kwargs=None, backend="joblib", n_jobs=2,
+              scheduler=None, client=None, progress=True, grid=None,
+              eval_seed=10_000) -> dict:
+    """Run (or resume) the assessment and write every table, figure and the report.
+
+    ``trials`` seeds per agent (0, 1, ...); ``models``: PILCO dynamics (``gp``, ``pbp`` = both
+    propagations, ``pbp-full``, ``pbp-diagonal``, ``cp``); ``sb3``: ``sac``, ``td3``, ``ppo``;
+    ``iterations``: PILCO's ``P``; ``sb3_budget``: SB3 env steps, evaluated every
+    ``eval_every``; ``pilco_kwargs``: PilcoAgent overrides for every model;
+    ``dynamics_kwargs``: ``{model: kwargs}``; ``sb3_kwargs``: ``{name: kwargs}``. Returns
+    ``{"files": [...], "aggregate": ..., "runs": [...]}``.
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    exp = build_experiment(trials, models, sb3, iterations, sb3_budget, eval_every,
+                           eval_episodes, pilco_kwargs, dynamics_kwargs, sb3_kwargs, grid=grid,
+                           eval_seed=eval_seed)
+    runs = run_experiment(exp, os.path.join(out_dir, "results.jsonl"), backend=backend,
+                          n_jobs=n_jobs, scheduler=scheduler, client=client, progress=progress)
+    return write_outputs(out_dir, runs, exp, iterations, progress=progress)
+
+
+def _iter_bar(items, desc, progress):
+    if not progress:
+        return items
+    from tqdm.auto import tqdm
+    return tqdm(items, desc=desc, unit="fig")
+
+
+def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
+    """Tables, figures and ``report.md`` from finished run records."""
+    from pilco_agent.harness import plots
+    from pilco_agent.harness.diagnostics import grid_states
+
+    P = int(iterations)
+    files = []
+
+    def path(name):
+        p = os.path.join(out_dir, name)
+        files.append(p)
+        return p
+
+    pilco_labels = [a.label for a in exp.agents if a.kind.startswith("pilco")]
+    sb3_labels = [a.label for a in exp.agents if not a.kind.startswith("pilco")]
+    by_agent = {a.label: [r for r in runs if r["agent"] == a.label] for a in exp.agents}
+
+    # ---- table 4.1
+    t41 = _table_4_1(by_agent, pilco_labels, P)
+    with open(path("table_4_1.md"), "w") as fh:
+        fh.write(t41 + "\n")
+
+    # ---- figures 4.1-4.11 from the first seed's grids
+    first = {m: next((r for r in by_agent[m] if r.get("diagnostics")
+                      and "true_u0" in r["diagnostics"]), None) for m in pilco_labels}
+    figs = []
+    sample = next((r for r in first.values() if r is not None), None)
+    if sample is not None:
+        diag = sample["diagnostics"]
+        th, om, _ = grid_states(diag["grid"])
+        true0 = np.asarray(diag["true_u0"])
+        figs.append(("fig_4_1_true_phase_portrait.png", lambda p: plots.plot_phase_portraits(
+            th, om, {"true dynamics, u = 0": true0}, p, "True phase portrait (u = 0)")))
+        for k, (fa, fb) in ((1, ("fig_4_2", "fig_4_3")), (P, ("fig_4_4", "fig_4_5"))):
+            learned = {m: np.asarray(r["diagnostics"]["snapshots"][str(k)]["mean_u0"])
+                       for m, r in first.items() if r is not None
+                       and str(k) in r["diagnostics"]["snapshots"]}
+            if not learned:
+                continue
+            errors = {m: d - true0 for m, d in learned.items()}
+            figs.append((f"{fa}_phase_portraits_P{k}.png",
+                         lambda p, L=learned, k=k: plots.plot_phase_portraits(
+                             th, om, L, p, f"Learned phase portraits (u = 0), P = {k}")))
+            figs.append((f"{fb}_phase_errors_P{k}.png",
+                         lambda p, E=errors, k=k: plots.plot_phase_portraits(
+                             th, om, E, p, f"Error of the learned phase portraits, P = {k}",
+                             error=True)))
+        for m, r in first.items():
+            if r is None:
+                continue
+            d = r["diagnostics"]
+            for u in d["controls"]:
+                maps = {f"P = {k}": d["snapshots"][str(k)]["log_det"][repr(float(u))]
+                        for k in d["iterations"] if str(k) in d["snapshots"]}
+                figs.append((f"logdet_{m}_u{float(u):+.2f}.png",
+                             lambda p, M=maps, m=m, u=u: plots.plot_logdet_maps(
+                                 th, om, M, p, f"log det Σ of {m}, u = {u}")))
+    for m in pilco_labels:
+        r = first.get(m) or next((x for x in by_agent[m] if x.get("diagnostics")), None)
+        if r is not None and r["diagnostics"].get("cost_initial"):
+            d = r["diagnostics"]
+            figs.append((f"cost_trajectories_{m}.png",
+                         lambda p, d=d, m=m: plots.plot_cost_trajectories(
+                             d["cost_initial"], d["cost_final"], p,
+                             f"Initial and final predicted cost, {m}")))
+    curves = {a: learning_curve(rs) for a, rs in by_agent.items() if rs}
+    figs.append(("learning_curves.png", lambda p: plots.plot_learning_curves(
+        curves, p, "Success rate and J against seconds of interaction")))
+    for name, draw in _iter_bar(figs, "figures", progress):
+        draw(path(name))
+
+    # ---- table 4.2 and the interaction ratios
+    agg = aggregate(runs)
+    t42 = _table_4_2(agg, exp, pilco_labels, sb3_labels, P)
+    ratio_md = ""
+    if "gp" in curves:
+        ratios = interaction_ratio(curves, "gp")
+        ratio_md = _ratio_table(ratios)
+    with open(path("table_4_2.md"), "w") as fh:
+        fh.write(t42 + "\n\n" + ratio_md + "\n")
+
+    report = _report(t41, t42, ratio_md, files, exp, P, runs)
+    with open(path("report.md"), "w") as fh:
+        fh.write(report)
+    return {"files": files, "aggregate": agg, "runs": runs}
+
+
+def _table_4_1(by_agent, labels, P) -> str:
+    rows = ["| model | mean err Δω | mean err Δθ | std Δω | std Δθ | runs | thesis mean Δω / Δθ "
+            "| thesis std Δω / Δθ |", "|---|---|---|---|---|---|---|---|"]
+    for m in labels:
+        for k in sorted({1, P}):
+            stats = [r["diagnostics"]["snapshots"][str(k)]["error"] for r in by_agent[m]
+                     if r.get("diagnostics") and str(k) in r["diagnostics"]["snapshots"]]
+            if not stats:
+                continue
+            mean = np.mean([s["mean"] for s in stats], axis=0)
+            std = np.mean([s["std"] for s in stats], axis=0)
+            th = THESIS_TABLE_4_1.get((_thesis_name(m), k))
+            ref = (f"{th[0]:.4f} / {th[1]:.4f} | {th[2]:.4f} / {th[3]:.4f}" if th else "- | -")
+            rows.append(f"| {m} (P={k}) | {mean[0]:.4f} | {mean[1]:.4f} | {std[0]:.4f} | "
+                        f"{std[1]:.4f} | {len(stats)} | {ref} |")
+    return "\n".join(rows)
+
+
+def _table_4_2(agg, exp, pilco_labels, sb3_labels, P) -> str:
+    specs = {a.label: a for a in exp.agents}
+    rows = ["| agent | interaction budget | runs | success rate | completion time in episode "
+            "(median) | interaction to first success (median [q25, q75]) | trials to first "
+            "success (median) | J (mean) | J (median [q25, q75]) | wall clock per run "
+            "(median) | thesis success / T / J |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for m in pilco_labels + sb3_labels:
+        if m not in agg:
+            continue
+        a = agg[m]
+        s = specs[m]
+        budget = (f"P = {P} iterations ({fmt(a['interaction_seconds']['median'], '.1f')} s)"
+                  if m in pilco_labels else f"{s.budget} steps "
+                  f"({fmt(a['interaction_seconds']['median'], '.0f')} s)")
+        fs = a["first_success_seconds"]
+        J = a["J"]
+        th = THESIS_TABLE_4_2.get(_thesis_name(m)) if m in pilco_labels else None
+        ref = f"{th[0]:.2f} / {th[1]:.2f} s / {th[2]:.2f}" if th else "-"
+        rows.append(
+            f"| {m} | {budget} | {a['n_runs']} | {fmt(a['success_rate'])} | "
+            f"{fmt(a['completion_time']['median'], '.2f')} s | "
+            f"{fmt(fs['median'], '.1f')} s [{fmt(fs['q25'], '.1f')}, {fmt(fs['q75'], '.1f')}] "
+            f"({fmt(a['runs_solved'])} of runs) | "
+            f"{fmt(a['trials_to_first_success']['median'], '.0f')} | {fmt(J['mean'])} | "
+            f"{fmt(J['median'])} [{fmt(J['q25'])}, {fmt(J['q75'])}] | "
+            f"{fmt(a['wall_seconds']['median'], '.0f')} s | {ref} |")
+    return "\n".join(rows)
+
+
+def _ratio_table(ratios) -> str:
+    rows = ["| agent | target success rate (GP's final) | interaction to reach it | ratio to GP |",
+            "|---|---|---|---|"]
+    for name, r in ratios.items():
+        rows.append(f"| {name} | {fmt(r['target_rate'])} | "
+                    f"{fmt(r['seconds'], '.1f', 'not reached')}"
+                    f"{' s' if r['seconds'] is not None else ''} | {fmt(r['ratio'], '.1f')} |")
+    return "\n".join(rows)
+
+
+def _report(t41, t42, ratio_md, files, exp, P, runs) -> str:
+    names = [os.path.basename(f) for f in files]
+    seeds = exp.seeds
+    lines = [
+        "# Reproduction of the thesis' assessment (chapter 4)", "",
+        f"{len(runs)} runs: agents {', '.join(a.label for a in exp.agents)}; seeds "
+        f"{seeds[0]}..{seeds[-1]} ({len(seeds)} per agent); PILCO P = {P} iterations; "
+        f"{exp.eval_episodes} seeded evaluation episodes (seed {exp.eval_seed}) after every "
+        f"PILCO trial and every {exp.eval_every} SB3 steps. Raw records: `results.jsonl`.", "",
+        "Definitions (`pilco_agent.metrics`, `pilco_agent.harness.metrics`): an episode is a "
+        "success when the tip stays within 0.2 m of upright for the whole last second; the "
+        "completion time is the first time after which it stays there; J is the sum of the "
+        "saturating costs over the 40-step (4 s) evaluation episode. An evaluation succeeds when "
+        "at least half of its episodes do; the success rate is the mean over runs of the final "
+        "evaluation's success fraction.", "",
+        "## Table 4.1: model error against the true phase portrait (u = 0)", "",
+        "Error = learned minus true one-step change Δx (dt = 0.1 s) over a 25x25 grid of angle "
+        "in [-π/2, 3π/2] and angular velocity in [-8, 8]; per run the mean and standard deviation "
+        "over the grid, averaged over runs. The thesis' x̄/ȳ are read as the angular-velocity and "
+        "angle components (the larger and the smaller error). The thesis' BNN is compared with "
+        "both PBP propagations (the model is the same; only the moment propagation in planning "
+        "differs).", "", t41, "",
+        "## Table 4.2: policy performance", "",
+        "The thesis' T̄ (8.19 s for the GP, longer than one 4 s episode) is most plausibly the "
+        "interaction time until the task was first completed, so compare it with the "
+        "'interaction to first success' column; the within-episode completion time is given too.",
+        "", t42, "", "Interaction needed to reach the GP agent's final success rate "
+        "(from the learning curves over seeds):", "", ratio_md, "",
+        "## Figures", "",
+        "log det Σ is the sum of the log latent predictive variances at a point input (exact "
+        "for GP and PBP, whose outputs are independent given a point input; an upper bound for "
+        "the convolution process). Thesis figures: "
+        + "; ".join(f"{m}: {', '.join(v)}" for m, v in THESIS_FIG.items()) + ".", "",
+    ]
+    lines += [f"- ![{n}]({n})" if n.endswith(".png") else f"- [{n}]({n})" for n in names]
+    lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,261 @@
+"""The comparison harness: metrics against hand-computed episodes, every agent kind on tiny
+budgets, identical results serially / with joblib / on a Dask LocalCluster, resumable sweeps."""
+import json
+
+import numpy as np
+import pytest
+
+import pilco_agent  # noqa: F401
+from pilco_agent.harness import (AGENT_KINDS, AgentSpec, AngleFeatureObservation, Experiment,
+                                 ResultStore, aggregate, episode_metrics, evaluate_agent,
+                                 evaluation_summary, interaction_ratio, learning_curve,
+                                 make_env, run_experiment, run_summary, run_task, strip_timing)
+from pilco_agent.harness import experiment as experiment_mod
+from pilco_agent.harness.agents import pilco_settings, sb3_settings
+
+PILCO_FAST = {"horizon": 10, "opt_max_iter": 3, "policy_kwargs": {"n_basis": 5}}
+DYN_FAST = {"pilco-gp": {"n_restarts": 0, "max_iter": 30},
+            "pilco-cp": {"n_restarts": 0, "max_iter": 30},
+            "pilco-pbp-full": {"hidden": [10], "epochs": 5},
+            "pilco-pbp-diagonal": {"hidden": [10], "epochs": 5}}
+SB3_FAST = {"sac": {"learning_starts": 40, "batch_size": 32},
+            "td3": {"learning_starts": 40, "batch_size": 32},
+            "ppo": {"n_steps": 40, "batch_size": 20, "n_epochs": 1}}
+
+
+def tiny_spec(kind, **kw):
+    if kind.startswith("pilco"):
+        return AgentSpec(kind, {**PILCO_FAST, "dynamics_kwargs": DYN_FAST[kind]},
+                         n_iterations=kw.pop("n_iterations", 1), **kw)
+    return AgentSpec(kind, SB3_FAST[kind], budget=kw.pop("budget", 80),
+                     eval_every=kw.pop("eval_every", 40), **kw)
+
+
+# ------------------------------------------------------------------------- metrics
+def test_episode_metrics_hand_computed():
+    dt = 0.1
+    # 8 steps outside the goal (0.2 m), back out once at step 10, then inside to the end (20)
+    d = np.array([1.9, 1.5, 1.0, 0.8, 0.5, 0.4, 0.3, 0.25, 0.1, 0.3] + [0.05] * 10)
+    c = np.linspace(0.9, 0.0, 20)
+    m = episode_metrics(d, c, dt)
+    assert m["success"] is True                   # the last 10 steps (1 s) are all inside
+    assert m["completion_time"] == pytest.approx(1.1)   # inside from d_11 on, at t = 11 dt
+    assert m["J"] == pytest.approx(float(np.sum(c)))
+    assert m["steps"] == 20
+    # inside for only the last 9 steps: no success, completion time still defined
+    d2 = d.copy()
+    d2[10] = 0.21
+    m2 = episode_metrics(d2, c, dt)
+    assert m2["success"] is False and m2["completion_time"] == pytest.approx(1.2)
+    # ends outside: neither
+    m3 = episode_metrics(np.r_[d[:-1], 0.5], c, dt)
+    assert m3["success"] is False and m3["completion_time"] is None
+    with pytest.raises(ValueError, match="same shape"):
+        episode_metrics(d, c[:-1], dt)
+
+
+def _ev(t, rate, J, trials, ct=None):
+    return {"interaction_seconds": t, "success_rate": rate, "J_mean": J, "trials": trials,
+            "completion_time": ct, "timesteps": int(round(t * 10))}
+
+
+def test_run_summary_aggregate_and_learning_curve_hand_computed():
+    runs = [
+        {"agent": "a", "seed": 0, "interaction_seconds": 12.0, "wall_seconds": 5.0,
+         "evaluations": [_ev(8.0, 0.0, 30.0, 2), _ev(12.0, 1.0, 10.0, 3, 1.5)]},
+        {"agent": "a", "seed": 1, "interaction_seconds": 12.0, "wall_seconds": 7.0,
+         "evaluations": [_ev(4.0, 0.5, 20.0, 1, 2.0), _ev(12.0, 0.4, 18.0, 3)]},
+        {"agent": "b", "seed": 0, "interaction_seconds": 100.0, "wall_seconds": 1.0,
+         "evaluations": [_ev(50.0, 0.0, 39.0, 13), _ev(100.0, 1.0, 12.0, 25, 1.0)]},
+    ]
+    s0, s1 = run_summary(runs[0]), run_summary(runs[1])
+    assert s0["first_success_seconds"] == 12.0 and s0["trials_to_first_success"] == 3
+    assert s0["final_success"] is True and s0["final_J"] == 10.0
+    assert s1["first_success_seconds"] == 4.0 and s1["final_success"] is False
+    agg = aggregate(runs)
+    assert list(agg) == ["a", "b"]
+    assert agg["a"]["success_rate"] == pytest.approx(0.7)
+    assert agg["a"]["J"]["median"] == pytest.approx(14.0)
+    assert agg["a"]["J"]["mean"] == pytest.approx(14.0)
+    assert agg["a"]["first_success_seconds"]["median"] == pytest.approx(8.0)
+    assert agg["a"]["runs_solved"] == 1.0
+    assert agg["a"]["completion_time"]["n"] == 1     # only run 0 ended with a completion
+    assert agg["a"]["wall_seconds"]["median"] == pytest.approx(6.0)
+    c = learning_curve(runs[:2])
+    assert c["seconds"] == [4.0, 8.0, 12.0]
+    # t=4: run 0 not yet evaluated (counts as failure), run 1 at 0.5
+    np.testing.assert_allclose(c["success_rate"], [0.25, 0.25, 0.7])
+    assert c["J_median"] == [20.0, 25.0, 14.0]
+    curves = {"a": c, "b": learning_curve(runs[2:])}
+    r = interaction_ratio(curves, "a")                  # target = a's final rate 0.7
+    assert r["a"]["seconds"] == 12.0 and r["b"]["seconds"] == 100.0
+    assert r["b"]["ratio"] == pytest.approx(100.0 / 12.0)
+    ev = evaluation_summary([{"success": True, "completion_time": 1.0, "J": 3.0},
+                             {"success": False, "completion_time": None, "J": 5.0}])
+    assert ev["success_rate"] == 0.5 and ev["J_mean"] == 4.0 and ev["completion_time"] == 1.0
+
+
+# ------------------------------------------------------------------------- agents, evaluation
+def test_angle_feature_observation_and_settings():
+    env = AngleFeatureObservation(make_env("pilco/PendulumODE-v0"))
+    obs, _ = env.reset(seed=3)
+    raw = env.unwrapped.state
+    np.testing.assert_allclose(obs, [np.cos(raw[1]), np.sin(raw[1]), raw[0]], rtol=1e-6)
+    assert env.observation_space.shape == (3,)
+    s = pilco_settings("pilco-pbp-diagonal", {"dynamics_kwargs": {"epochs": 3}, "horizon": 7})
+    assert s["dynamics_kwargs"] == {"propagation": "diagonal", "epochs": 3} and s["horizon"] == 7
+    assert sb3_settings("td3", {"policy_kwargs": {"net_arch": [8]}})["policy_kwargs"] == {
+        "net_arch": [8]}
+    with pytest.raises(ValueError, match="unknown agent kind"):
+        AgentSpec("dqn")
+    with pytest.raises(ValueError, match="n_iterations"):
+        AgentSpec("sac", n_iterations=3)
+    with pytest.raises(ValueError, match="unique"):
+        Experiment([AgentSpec("sac"), AgentSpec("sac")])
+
+
+class _Recorder:
+    """An SB3-style agent with a fixed linear policy that records each episode's first obs."""
+
+    def __init__(self, gain):
+        self.gain, self.starts = gain, []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        if episode_start is not None and episode_start[0]:
+            self.starts.append(np.array(obs[0], float))
+        return np.clip(self.gain * obs[:, :1], -2.5, 2.5).astype(np.float32), None
+
+
+def test_every_agent_meets_the_same_seeded_episodes():
+    runs = {}
+    for kind, gain in (("pilco-gp", 0.0), ("pilco-gp", 3.0), ("sac", 1.0)):
+        agent = _Recorder(gain)
+        ev = evaluate_agent(agent, "pilco/PendulumODE-v0", None, kind, 3, 123, 0.1)
+        runs[(kind, gain)] = (agent.starts, ev)
+    a, b, c = runs.values()
+    assert len(a[0]) == 3
+    np.testing.assert_array_equal(np.array(a[0]), np.array(b[0]))  # same starts, any policy
+    # the SB3 agent sees [cos, sin, omega] of the same start states
+    for raw, feat in zip(a[0], c[0]):
+        np.testing.assert_allclose(feat, [np.cos(raw[1]), np.sin(raw[1]), raw[0]], rtol=1e-5)
+    assert len({tuple(s) for s in a[0]}) == 3                     # episodes differ
+    # doing nothing from hanging down: cost near 1 every step, never a success
+    assert a[1]["success_rate"] == 0.0 and 39.0 < a[1]["J_mean"] <= 40.0
+    assert all(e["steps"] == 40 for e in a[1]["episodes"])
+
+
+@pytest.fixture(scope="module")
+def tiny_runs():
+    exp = Experiment([tiny_spec(k) for k in AGENT_KINDS], seeds=[0], eval_episodes=2,
+                     diagnostics=(1,), diagnostics_grid={"n": 5})
+    return {t["agent"]: run_task(t) for t in exp.tasks()}
+
+
+@pytest.mark.parametrize("kind", AGENT_KINDS)
+def test_every_agent_kind_gives_well_formed_results(tiny_runs, kind):
+    r = tiny_runs[kind]
+    json.dumps(r)                                            # JSON-able as stored
+    assert r["agent"] == kind and r["seed"] == 0 and r["dt"] == pytest.approx(0.1)
+    evs = r["evaluations"]
+    if kind.startswith("pilco"):
+        assert r["timesteps"] == 20 and r["trials"] == 2     # 1 random + 1 policy trial
+        assert len(evs) == 1 and evs[0]["iteration"] == 1 and evs[0]["trials"] == 2
+        assert len(r["history"]) == 1
+        snap = r["diagnostics"]["snapshots"]["1"]
+        assert len(snap["error"]["mean"]) == 2 and len(snap["mean_u0"]) == 25
+        assert set(snap["log_det"]) == {"0.0", "-2.5", "1.25"}
+        assert all(np.isfinite(snap["log_det"]["0.0"]))
+        assert len(r["diagnostics"]["cost_initial"]["cost_mean"]) == 10
+    else:
+        assert r["timesteps"] == 80 and r["trials"] == 2     # two 40-step episodes
+        assert [e["timesteps"] for e in evs] == [40, 80]
+        assert [e["trials"] for e in evs] == [1, 2]
+    assert r["interaction_seconds"] == pytest.approx(r["timesteps"] * 0.1)
+    for ev in evs:
+        assert ev["n_episodes"] == 2 and len(ev["episodes"]) == 2
+        assert 0.0 <= ev["success_rate"] <= 1.0
+        assert ev["interaction_seconds"] == pytest.approx(ev["timesteps"] * 0.1)
+        for e in ev["episodes"]:
+            assert e["steps"] == 40 and 0.0 <= e["J"] <= 40.0
+    assert r["wall_seconds"] > 0 and r["key"].startswith(f"{kind}|seed=0|")
+    s = run_summary(r)
+    assert s["final_J"] == evs[-1]["J_mean"]
+
+
+# ------------------------------------------------------------------------- backends
+def _determinism_experiment():
+    return Experiment([tiny_spec("pilco-gp"), tiny_spec("sac", budget=60, eval_every=30)],
+                      seeds=[0, 1], eval_episodes=1)
+
+
+@pytest.fixture(scope="module")
+def serial_runs(tmp_path_factory):
+    path = tmp_path_factory.mktemp("serial") / "r.jsonl"
+    return run_experiment(_determinism_experiment(), path, backend="serial", progress=False)
+
+
+def test_seeds_matter_and_runs_are_reproducible(serial_runs):
+    a = {(r["agent"], r["seed"]): r for r in serial_runs}
+    assert len(a) == 4
+    assert a[("pilco-gp", 0)]["history"][0]["predicted_return"] != \
+        a[("pilco-gp", 1)]["history"][0]["predicted_return"]
+    assert a[("sac", 0)]["evaluations"][-1]["J_mean"] != a[("sac", 1)]["evaluations"][-1]["J_mean"]
+
+
+def test_joblib_gives_identical_results(serial_runs, tmp_path):
+    runs = run_experiment(_determinism_experiment(), tmp_path / "r.jsonl", backend="joblib",
+                          n_jobs=2, progress=False)
+    assert [strip_timing(r) for r in runs] == [strip_timing(r) for r in serial_runs]
+
+
+def test_dask_local_cluster_gives_identical_results(serial_runs, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  protocol="tcp://", host="127.0.0.1",
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        runs = run_experiment(_determinism_experiment(), tmp_path / "r.jsonl", backend="dask",
+                              client=client, progress=False)
+        # and through the scheduler address, as `--scheduler ADDRESS` does
+        more = run_experiment(Experiment([tiny_spec("pilco-gp")], seeds=[2], eval_episodes=1),
+                              tmp_path / "r2.jsonl", backend="dask",
+                              scheduler=cluster.scheduler_address, progress=False)
+    assert [strip_timing(r) for r in runs] == [strip_timing(r) for r in serial_runs]
+    assert len(more) == 1 and more[0]["seed"] == 2
+
+
+def test_interrupted_sweep_resumes_without_rerunning(tmp_path, monkeypatch):
+    calls = []
+    real = experiment_mod.run_task
+
+    def counting(task):
+        calls.append(task["key"])
+        return real(task)
+
+    monkeypatch.setattr(experiment_mod, "run_task", counting)
+    exp = Experiment([tiny_spec("ppo", budget=40, eval_every=40)], seeds=[0, 1, 2],
+                     eval_episodes=1)
+    path = tmp_path / "r.jsonl"
+    first = run_experiment(exp, path, backend="serial", progress=False, max_runs=1)
+    assert len(first) == 1 and len(calls) == 1
+    with open(path, "a") as fh:                      # killed while writing the next line
+        fh.write('{"key": "ppo|seed=1|trunc')
+    runs = run_experiment(exp, path, backend="serial", progress=False)
+    assert len(calls) == 3 and calls[0] not in calls[1:]
+    assert [r["seed"] for r in runs] == [0, 1, 2]
+    assert len(ResultStore(path).read()) == 3        # the truncated line is skipped
+    run_experiment(exp, path, backend="serial", progress=False)
+    assert len(calls) == 3                           # everything done: nothing reruns
+    # a different budget is a different configuration: new runs, not mixed with the old
+    exp2 = Experiment([tiny_spec("ppo", budget=80, eval_every=40)], seeds=[0], eval_episodes=1)
+    runs2 = run_experiment(exp2, path, backend="serial", progress=False)
+    assert len(calls) == 4 and runs2[0]["timesteps"] == 80
+    assert runs2[0]["config_hash"] != runs[0]["config_hash"]
+
+
+def test_bad_backend_and_missing_scheduler(tmp_path):
+    exp = Experiment([tiny_spec("ppo")], seeds=[0])
+    with pytest.raises(ValueError, match="backend"):
+        run_experiment(exp, tmp_path / "r.jsonl", backend="mpi")
+    with pytest.raises(ValueError, match="scheduler"):
+        run_experiment(exp, tmp_path / "r.jsonl", backend="dask", progress=False)
