@@ -6,6 +6,8 @@ deep inside a Cholesky factorisation.
 """
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
 
@@ -18,9 +20,15 @@ def as_float_array(value, name: str, ndim: int | None = None, shape: tuple | Non
     if isinstance(value, (str, bytes)) or value is None:
         raise TypeError(f"{name} must be an array of numbers, got {type(value).__name__}")
     try:
-        arr = np.asarray(value, dtype=float)
+        raw = np.asarray(value)
+        kind = raw.dtype.kind
+        if kind in "USVcMm" or (kind == "O" and not all(
+                isinstance(v, numbers.Real) for v in raw.flat)):
+            raise TypeError(f"got dtype {raw.dtype}" if kind != "O" else
+                            "got an object array with non-numeric entries")
+        arr = np.asarray(raw, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be an array of numbers: {exc}") from None
+        raise TypeError(f"{name} must be an array of real numbers: {exc}") from None
     if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
     if shape is not None:
@@ -32,8 +40,12 @@ def as_float_array(value, name: str, ndim: int | None = None, shape: tuple | Non
     return arr
 
 
-def check_mean_cov(m, S, dim: int | None = None, name: str = "input", psd_tol: float = 1e-8):
+def check_mean_cov(m, S, dim: int | None = None, name: str = "input", psd_tol: float = 1e-6):
     """Validate a Gaussian ``N(m, S)``: ``m [D]``, ``S [D, D]`` symmetric PSD, finite.
+
+    PSD up to round-off: the smallest eigenvalue may be negative by ``psd_tol`` times the
+    largest entry (moment matching of nearly deterministic quantities, e.g. ``sin`` and ``cos``
+    of a well-known angle, produces such round-off).
 
     Returns float64 copies. Autograd boxes are passed through unchanged (only checked by shape),
     so the check can sit inside differentiated code.
@@ -48,8 +60,8 @@ def check_mean_cov(m, S, dim: int | None = None, name: str = "input", psd_tol: f
     D = m.shape[0] if dim is None else dim
     m = as_float_array(m, f"{name} mean", shape=(D,))
     S = as_float_array(S, f"{name} covariance", shape=(D, D))
-    scale = max(1.0, float(np.max(np.abs(S)))) if S.size else 1.0
-    if not np.allclose(S, S.T, atol=1e-8 * scale, rtol=1e-6):
+    scale = float(np.max(np.abs(S))) if S.size else 0.0
+    if not np.allclose(S, S.T, atol=1e-8 * max(scale, 1e-300), rtol=1e-6):
         raise ValueError(f"{name} covariance is not symmetric")
     if D:
         lam_min = float(np.linalg.eigvalsh(0.5 * (S + S.T)).min())

@@ -1,0 +1,107 @@
+"""Many-seed learning study of PilcoAgent on the pendulum (issue 4's acceptance; also PBP/CP).
+
+    python benchmarks/bench_agent_seeds.py --dynamics gp --seeds 20 --iterations 10 --jobs 2
+    python benchmarks/bench_agent_seeds.py --dynamics pbp --dynamics-kwargs '{"propagation": "diagonal"}'
+
+Each run: 1 random trial + ``--iterations`` learning iterations with the thesis defaults.
+Prints one line per finished run and, at the end, the success rate (a success within the
+iterations), the median and worst number of learning trials and seconds of interaction
+(random trial included) to the first successful trial, and the median wall-clock time per run.
+Finished runs are appended to ``--out`` (JSON lines) at once; a rerun skips seeds already there.
+"""
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+from joblib import Parallel, delayed
+
+
+def run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs):
+    from threadpoolctl import threadpool_limits
+
+    import gymnasium as gym
+
+    import pilco_agent  # noqa: F401
+    from pilco_agent import PilcoAgent
+
+    with threadpool_limits(1):
+        t0 = time.perf_counter()
+        env = gym.make("pilco/PendulumODE-v0")
+        agent = PilcoAgent("rbf", env, dynamics=dynamics, dynamics_kwargs=dynamics_kwargs,
+                           seed=seed, **agent_kwargs)
+        agent.learn(n_iterations=iterations)
+        wall = time.perf_counter() - t0
+    hist = agent.history
+    first = next((r for r in hist if r["success"]), None)
+    return {
+        "seed": seed, "dynamics": dynamics, "dynamics_kwargs": dynamics_kwargs,
+        "agent_kwargs": agent_kwargs, "iterations": iterations,
+        "success": first is not None,
+        "first_success_iteration": None if first is None else first["iteration"],
+        "interaction_s_to_success": None if first is None else first["timesteps"] * agent.dt,
+        "final_success": bool(hist[-1]["success"]),
+        "trial_returns": [r["trial_return"] for r in hist],
+        "predicted_returns": [r["predicted_return"] for r in hist],
+        "successes": [bool(r["success"]) for r in hist],
+        "horizons": [r["next_horizon"] for r in hist],
+        "wall_clock_s": wall,
+        "seconds_fit": sum(r["seconds_fit"] for r in hist),
+        "seconds_policy": sum(r["seconds_policy"] for r in hist),
+        "nan_backoffs": sum(r["opt_nan_backoffs"] for r in hist),
+    }
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dynamics", default="gp")
+    p.add_argument("--dynamics-kwargs", default="{}")
+    p.add_argument("--agent-kwargs", default="{}")
+    p.add_argument("--seeds", type=int, default=20)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--iterations", type=int, default=10)
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--out", default=None)
+    a = p.parse_args()
+    dkw, akw = json.loads(a.dynamics_kwargs), json.loads(a.agent_kwargs)
+    out = a.out or f"out/bench_agent_{a.dynamics}.jsonl"
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    key = json.dumps([a.dynamics, dkw, akw, a.iterations], sort_keys=True)
+    done = {}
+    if os.path.exists(out):
+        for line in open(out):
+            r = json.loads(line)
+            if json.dumps([r["dynamics"], r["dynamics_kwargs"], r["agent_kwargs"],
+                           r["iterations"]], sort_keys=True) == key:
+                done[r["seed"]] = r
+    seeds = [s for s in range(a.first_seed, a.first_seed + a.seeds) if s not in done]
+    print(f"{len(done)} runs already in {out}; running seeds {seeds}", flush=True)
+    results = list(done.values())
+    gen = Parallel(n_jobs=a.jobs, return_as="generator_unordered")(
+        delayed(run_one)(s, a.dynamics, dkw, a.iterations, akw) for s in seeds)
+    for r in gen:
+        with open(out, "a") as fh:
+            fh.write(json.dumps(r) + "\n")
+        results.append(r)
+        print(f"seed {r['seed']:3d}: success={r['success']} first at iteration "
+              f"{r['first_success_iteration']} ({r['interaction_s_to_success']} s), final "
+              f"success={r['final_success']}, J trials {np.round(r['trial_returns'], 1)}, "
+              f"{r['wall_clock_s'] / 60:.1f} min", flush=True)
+    results = [r for r in results if a.first_seed <= r["seed"] < a.first_seed + a.seeds]
+    n_ok = sum(r["success"] for r in results)
+    its = [r["first_success_iteration"] for r in results if r["success"]]
+    secs = [r["interaction_s_to_success"] for r in results if r["success"]]
+    print(f"\n{a.dynamics} {dkw}: success {n_ok}/{len(results)} within {a.iterations} "
+          f"iterations; final-trial success {sum(r['final_success'] for r in results)}/"
+          f"{len(results)}")
+    if its:
+        print(f"learning trials to first success: median {np.median(its):.1f}, worst "
+              f"{max(its)}; interaction to first success: median {np.median(secs):.1f} s, "
+              f"worst {max(secs):.1f} s")
+    print(f"wall clock per run: median {np.median([r['wall_clock_s'] for r in results]) / 60:.1f}"
+          f" min (jobs={a.jobs} on this machine)")
+
+
+if __name__ == "__main__":
+    main()
