@@ -139,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "seeded episodes: success rate, completion time, J.")
     p.add_argument("path", help="the agent's .zip")
     p.add_argument("--env", default="pilco/PendulumODE-v0", help="Gymnasium env id")
+    p.add_argument("--algo", choices=["sac", "td3", "ppo"], default=None,
+                   help="SB3 algorithm of the zip (default: read from the archive)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     _add_eval(p, every=False)
 
@@ -224,7 +226,9 @@ def _cmd_train(args) -> int:
             agent.learn(total_timesteps=args.budget, progress_bar=True)
         steps = agent.num_timesteps
     else:
-        agent.learn(total_timesteps=args.budget or 20_000, progress_bar=True)
+        from pilco_agent.harness.evaluation import sb3_progress_callback
+        total = args.budget or 20_000
+        agent.learn(total_timesteps=total, callback=sb3_progress_callback(total))
         steps = agent.num_timesteps
     seconds = time.perf_counter() - t0
     agent.save(stem + ".zip")
@@ -279,7 +283,7 @@ def _print_eval(ev):
 def _cmd_evaluate(args) -> int:
     from pilco_agent.harness.agents import load_agent, make_env
     from pilco_agent.harness.evaluation import evaluate_agent
-    agent, kind = load_agent(args.path)
+    agent, kind = load_agent(args.path, algo=args.algo)
     kind = "pilco-gp" if kind == "pilco" else kind   # any PILCO kind: raw observations
     dt = float(make_env(args.env, None, None).unwrapped.dt)
     ev = evaluate_agent(agent, args.env, None, kind, args.eval_episodes, args.eval_seed, dt)
@@ -293,9 +297,9 @@ def _cmd_evaluate(args) -> int:
 def _summary_markdown(runs) -> str:
     from pilco_agent.harness.metrics import aggregate, fmt
     agg = aggregate(runs)
-    rows = ["| agent | runs | interaction (median) | success rate | completion time (median)"
+    rows = [("| agent | runs | interaction (median) | success rate | completion time (median)"
             " | interaction to first success (median [q25, q75]) | trials to first success "
-            "(median) | J (median [q25, q75]) | wall clock (median) |",
+            "(median) | J (median [q25, q75]) | wall clock (median) |"),
             "|---|---|---|---|---|---|---|---|---|"]
     for name, a in agg.items():
         fs, J = a["first_success_seconds"], a["J"]

@@ -6,10 +6,24 @@ import numpy as np
 import pytest
 
 import pilco_agent  # noqa: F401
-from pilco_agent.harness import (AGENT_KINDS, AgentSpec, AngleFeatureObservation, Experiment,
-                                 ResultStore, aggregate, episode_metrics, evaluate_agent,
-                                 evaluation_summary, interaction_ratio, learning_curve,
-                                 make_env, run_experiment, run_summary, run_task, strip_timing)
+from pilco_agent.harness import (
+    AGENT_KINDS,
+    AgentSpec,
+    AngleFeatureObservation,
+    Experiment,
+    ResultStore,
+    aggregate,
+    episode_metrics,
+    evaluate_agent,
+    evaluation_summary,
+    interaction_ratio,
+    learning_curve,
+    make_env,
+    run_experiment,
+    run_summary,
+    run_task,
+    strip_timing,
+)
 from pilco_agent.harness import experiment as experiment_mod
 from pilco_agent.harness.agents import pilco_settings, sb3_settings
 
@@ -56,7 +70,7 @@ def test_episode_metrics_hand_computed():
 
 def _ev(t, rate, J, trials, ct=None):
     return {"interaction_seconds": t, "success_rate": rate, "J_mean": J, "trials": trials,
-            "completion_time": ct, "timesteps": int(round(t * 10))}
+            "completion_time": ct, "timesteps": round(t * 10)}
 
 
 def test_run_summary_aggregate_and_learning_curve_hand_computed():

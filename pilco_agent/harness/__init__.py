@@ -4,14 +4,33 @@ the thesis' assessment (:mod:`pilco_agent.harness.reproduce`).
 
 See ``docs/harness.md`` for the walk-through and the SB3 hyper-parameters.
 """
-from pilco_agent.harness.agents import (AGENT_KINDS, PILCO_KINDS, SB3_HYPERPARAMS, SB3_KINDS,
-                                        AngleFeatureObservation, build_agent, load_agent,
-                                        make_env)
+from pilco_agent.harness.agents import (
+                                        AGENT_KINDS,
+                                        PILCO_KINDS,
+                                        SB3_HYPERPARAMS,
+                                        SB3_KINDS,
+                                        AngleFeatureObservation,
+                                        build_agent,
+                                        load_agent,
+                                        make_env,
+)
 from pilco_agent.harness.evaluation import evaluate_agent
-from pilco_agent.harness.experiment import (AgentSpec, Experiment, ResultStore, run_experiment,
-                                            run_task, strip_timing)
-from pilco_agent.harness.metrics import (aggregate, episode_metrics, evaluation_summary,
-                                         interaction_ratio, learning_curve, run_summary)
+from pilco_agent.harness.experiment import (
+                                        AgentSpec,
+                                        Experiment,
+                                        ResultStore,
+                                        run_experiment,
+                                        run_task,
+                                        strip_timing,
+)
+from pilco_agent.harness.metrics import (
+                                        aggregate,
+                                        episode_metrics,
+                                        evaluation_summary,
+                                        interaction_ratio,
+                                        learning_curve,
+                                        run_summary,
+)
 
 __all__ = [
     "AGENT_KINDS", "PILCO_KINDS", "SB3_HYPERPARAMS", "SB3_KINDS", "AgentSpec",

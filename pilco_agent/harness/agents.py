@@ -158,9 +158,14 @@ def build_agent(kind: str, env, seed: int, overrides: dict | None = None):
     return cls(policy, env, seed=int(seed), verbose=0, **settings)
 
 
-def load_agent(path, env=None):
+#: settings only one of the SB3 algorithms saves (to tell them apart in an archive)
+_SB3_MARKERS = {"ppo": "clip_range", "sac": "target_entropy", "td3": "policy_delay"}
+
+
+def load_agent(path, env=None, algo: str | None = None):
     """Load a saved agent: a PilcoAgent archive or an SB3 zip (the algorithm is read from
-    the archive). Returns ``(agent, kind)``; ``kind`` is ``"pilco"`` or ``"sac"``/... ."""
+    the archive unless ``algo`` says it). Returns ``(agent, kind)``; ``kind`` is ``"pilco"``
+    or ``"sac"``/``"td3"``/``"ppo"``."""
     import json
     import zipfile
     with zipfile.ZipFile(path) as zf:
@@ -172,11 +177,14 @@ def load_agent(path, env=None):
             raise ValueError(f"{path} is neither a PilcoAgent archive nor a stable-baselines3 "
                              f"zip")
         data = json.loads(zf.read("data"))
-    module = str(data.get("policy_class", {}).get("__module__", ""))
-    for kind in SB3_KINDS:
-        if f".{kind}." in module:
-            import stable_baselines3 as sb3
-            cls = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO}[kind]
-            return cls.load(path, env=env, device="cpu"), kind
-    raise ValueError(f"{path}: cannot tell which stable-baselines3 algorithm saved it "
-                     f"(policy module {module!r}); supported: {list(SB3_KINDS)}")
+    if algo is None:
+        found = [k for k, key in _SB3_MARKERS.items() if key in data]
+        if len(found) != 1:
+            raise ValueError(f"{path}: cannot tell which stable-baselines3 algorithm saved it; "
+                             f"pass algo= (one of {list(SB3_KINDS)})")
+        algo = found[0]
+    if algo not in SB3_KINDS:
+        raise ValueError(f"algo must be one of {list(SB3_KINDS)}, got {algo!r}")
+    import stable_baselines3 as sb3
+    cls = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO}[algo]
+    return cls.load(path, env=env, device="cpu"), algo

@@ -135,3 +135,22 @@ def sb3_eval_callback(schedule: EvalSchedule, eval_every: int, t_start: float):
                 self._evaluate()
 
     return _EvalEvery()
+
+
+def sb3_progress_callback(total: int, desc: str = "SB3 steps"):
+    """A tqdm bar over an SB3 agent's environment steps (SB3's own bar needs ``rich``)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    class _Bar(BaseCallback):
+        def _on_training_start(self):
+            self.bar = tqdm(total=int(total), desc=desc, unit="step")
+
+        def _on_step(self) -> bool:
+            self.bar.update(1)
+            return True
+
+        def _on_training_end(self):
+            self.bar.close()
+
+    return _Bar()

@@ -26,7 +26,7 @@ import logging
 import math
 import os
 import time
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -195,8 +195,7 @@ def run_task(task: dict) -> dict:
 
 
 def _run_task(task: dict) -> dict:
-    from pilco_agent.harness.evaluation import (EvalSchedule, pilco_eval_callback,
-                                                sb3_eval_callback)
+    from pilco_agent.harness.evaluation import EvalSchedule, pilco_eval_callback, sb3_eval_callback
     t0 = time.perf_counter()
     kind = task["kind"]
     env = make_env(task["env_id"], task["env_kwargs"], kind)

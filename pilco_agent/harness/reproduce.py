@@ -27,7 +27,7 @@ import os
 import numpy as np
 
 from pilco_agent.harness.experiment import AgentSpec, Experiment, run_experiment
-from pilco_agent.harness.metrics import (aggregate, fmt, interaction_ratio, learning_curve)
+from pilco_agent.harness.metrics import aggregate, fmt, interaction_ratio, learning_curve
 
 MODEL_KINDS = {"gp": ["gp"], "pbp": ["pbp-diagonal", "pbp-full"], "pbp-full": ["pbp-full"],
                "pbp-diagonal": ["pbp-diagonal"], "cp": ["cp"]}
@@ -72,7 +72,7 @@ def parse_sb3(names) -> list[str]:
 
 
 def snapshot_iterations(P: int) -> list[int]:
-    return sorted({1, int(math.ceil(P / 2)), int(P)})
+    return sorted({1, math.ceil(P / 2), int(P)})
 
 
 def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
@@ -220,8 +220,8 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
 
 
 def _table_4_1(by_agent, labels, P) -> str:
-    rows = ["| model | mean err Δω | mean err Δθ | std Δω | std Δθ | runs | thesis mean Δω / Δθ "
-            "| thesis std Δω / Δθ |", "|---|---|---|---|---|---|---|---|"]
+    rows = [("| model | mean err Δω | mean err Δθ | std Δω | std Δθ | runs | thesis mean Δω / Δθ "
+            "| thesis std Δω / Δθ |"), "|---|---|---|---|---|---|---|---|"]
     for m in labels:
         for k in sorted({1, P}):
             stats = [r["diagnostics"]["snapshots"][str(k)]["error"] for r in by_agent[m]
@@ -239,10 +239,10 @@ def _table_4_1(by_agent, labels, P) -> str:
 
 def _table_4_2(agg, exp, pilco_labels, sb3_labels, P) -> str:
     specs = {a.label: a for a in exp.agents}
-    rows = ["| agent | interaction budget | runs | success rate | completion time in episode "
+    rows = [("| agent | interaction budget | runs | success rate | completion time in episode "
             "(median) | interaction to first success (median [q25, q75]) | trials to first "
             "success (median) | J (mean) | J (median [q25, q75]) | wall clock per run "
-            "(median) | thesis success / T / J |",
+            "(median) | thesis success / T / J |"),
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in pilco_labels + sb3_labels:
         if m not in agg:
@@ -282,29 +282,29 @@ def _report(t41, t42, ratio_md, files, exp, P, runs) -> str:
     seeds = exp.seeds
     lines = [
         "# Reproduction of the thesis' assessment (chapter 4)", "",
-        f"{len(runs)} runs: agents {', '.join(a.label for a in exp.agents)}; seeds "
+        (f"{len(runs)} runs: agents {', '.join(a.label for a in exp.agents)}; seeds "
         f"{seeds[0]}..{seeds[-1]} ({len(seeds)} per agent); PILCO P = {P} iterations; "
         f"{exp.eval_episodes} seeded evaluation episodes (seed {exp.eval_seed}) after every "
-        f"PILCO trial and every {exp.eval_every} SB3 steps. Raw records: `results.jsonl`.", "",
-        "Definitions (`pilco_agent.metrics`, `pilco_agent.harness.metrics`): an episode is a "
+        f"PILCO trial and every {exp.eval_every} SB3 steps. Raw records: `results.jsonl`."), "",
+        ("Definitions (`pilco_agent.metrics`, `pilco_agent.harness.metrics`): an episode is a "
         "success when the tip stays within 0.2 m of upright for the whole last second; the "
         "completion time is the first time after which it stays there; J is the sum of the "
         "saturating costs over the 40-step (4 s) evaluation episode. An evaluation succeeds when "
         "at least half of its episodes do; the success rate is the mean over runs of the final "
-        "evaluation's success fraction.", "",
+        "evaluation's success fraction."), "",
         "## Table 4.1: model error against the true phase portrait (u = 0)", "",
-        "Error = learned minus true one-step change Δx (dt = 0.1 s) over a 25x25 grid of angle "
+        ("Error = learned minus true one-step change Δx (dt = 0.1 s) over a 25x25 grid of angle "
         "in [-π/2, 3π/2] and angular velocity in [-8, 8]; per run the mean and standard deviation "
         "over the grid, averaged over runs. The thesis' x̄/ȳ are read as the angular-velocity and "
         "angle components (the larger and the smaller error). The thesis' BNN is compared with "
         "both PBP propagations (the model is the same; only the moment propagation in planning "
-        "differs).", "", t41, "",
+        "differs)."), "", t41, "",
         "## Table 4.2: policy performance", "",
-        "The thesis' T̄ (8.19 s for the GP, longer than one 4 s episode) is most plausibly the "
+        ("The thesis' T̄ (8.19 s for the GP, longer than one 4 s episode) is most plausibly the "
         "interaction time until the task was first completed, so compare it with the "
-        "'interaction to first success' column; the within-episode completion time is given too.",
-        "", t42, "", "Interaction needed to reach the GP agent's final success rate "
-        "(from the learning curves over seeds):", "", ratio_md, "",
+        "'interaction to first success' column; the within-episode completion time is given too."),
+        "", t42, "", ("Interaction needed to reach the GP agent's final success rate "
+        "(from the learning curves over seeds):"), "", ratio_md, "",
         "## Figures", "",
         "log det Σ is the sum of the log latent predictive variances at a point input (exact "
         "for GP and PBP, whose outputs are independent given a point input; an upper bound for "
