@@ -9,8 +9,10 @@ One step from ``x_t ~ N(m, S)`` (``x [D]`` the raw state):
 4. ``m' = m + M`` and ``S' = S + S_D + Cov[x, Delta] + Cov[x, Delta]^T`` with
    ``Cov[x, Delta] = Cov[x, input] S_input^-1 C``.
 
-The functions are pure and written with ``autograd.numpy``: ``expected_return`` is
-differentiated with respect to the policy's flat parameter vector by autograd.
+The functions are pure and differentiable by autograd: ``expected_return`` is differentiated
+with respect to the policy's flat parameter vector. For speed, a step and a whole horizon are
+single autograd primitives with hand-written VJPs (:mod:`pilco_agent._rollout_vjp`, which also
+keeps the plain autograd statements ``propagate_reference``/``expected_return_reference``).
 """
 from __future__ import annotations
 
@@ -24,13 +26,18 @@ import numpy as np
 import scipy.optimize
 from threadpoolctl import threadpool_limits
 
+from pilco_agent._rollout_vjp import SOLVE_JITTER as _SOLVE_JITTER
+from pilco_agent._rollout_vjp import (
+    expected_return_reference,
+    expected_return_start,
+    propagate_reference,
+    propagate_step,
+)
 from pilco_agent._validation import check_mean_cov
-from pilco_agent.costs.base import objective
 from pilco_agent.moments import angle_features, angle_features_point
 
 logger = logging.getLogger("pilco_agent")
 
-_SOLVE_JITTER = 1e-10
 #: a predicted covariance's smallest eigenvalue may be this much below 0, relative to its largest
 PSD_TOLERANCE = 1e-6
 
@@ -123,27 +130,21 @@ def propagate(m, S, model, policy, layout: StateLayout, params=None, *, prepared
 
     ``prepared`` is ``policy.prepare(params)`` and ``features`` the ``(mz, Sz)`` of
     ``angle_features(m, S, layout.angle_dims)``, when the caller already has them.
+    Differentiable by autograd w.r.t. ``m``, ``S``, ``features`` and the policy's parameters:
+    the step is one primitive with a hand-written VJP (:mod:`pilco_agent._rollout_vjp`; the
+    model's and the policy's moments inside it are differentiated by autograd).
     """
-    D = layout.state_dim
-    pi, mi = list(layout.policy_inputs), list(layout.model_inputs)
     if prepared is None:
         prepared = policy.prepare(policy.get_params() if params is None else params)
     if features is None:
         mz, Sz, _ = angle_features(m, S, layout.angle_dims)
     else:
         mz, Sz = features
-    mp, Sp = mz[pi], Sz[pi][:, pi]
-    mu_u, S_u, C_pu = policy.moments(mp, Sp, prepared=prepared)
-    C_zu = anp.dot(Sz[:, pi], _solve_psd(Sp, C_pu))                       # [F, U]
-    mj = anp.concatenate([mz, mu_u])
-    Sj = anp.concatenate([anp.concatenate([Sz, C_zu], axis=1),
-                          anp.concatenate([anp.transpose(C_zu), _sym(S_u)], axis=1)], axis=0)
-    mm, Sm = mj[mi], Sj[mi][:, mi]
-    M, S_D, C_mD = model.predict_moments(mm, Sm)
-    C_xD = anp.dot(Sj[:D][:, mi], _solve_psd(Sm, C_mD))                   # Cov[x, Delta] [D, D]
-    m_next = m + M
-    S_next = _sym(S + S_D + C_xD + anp.transpose(C_xD))
-    return m_next, S_next, mu_u, S_u
+    out = propagate_step(model, policy, layout, m, S, mz, Sz, prepared)
+    if out is None:     # a prepare() output of unusual structure: plain autograd
+        return propagate_reference(m, S, model, policy, layout, prepared=prepared,
+                                   features=(mz, Sz))
+    return out
 
 
 @dataclass
@@ -207,14 +208,21 @@ def expected_return(params, model, policy, cost, m0, S0, horizon: int, layout: S
 
     Differentiable by autograd with respect to ``params`` (the policy's flat vector).
     ``m0``/``S0`` may be a single start or a list of starts (thesis eq. 3.16), averaged.
+    The horizon from each start is one autograd primitive whose backward pass chains the
+    steps' hand-written VJPs (:func:`pilco_agent._rollout_vjp.expected_return_start`); only
+    ``policy.prepare(params)`` and the model's/policy's own moment functions are traced.
     """
     starts = m0 if isinstance(m0, (list, tuple)) else [m0]
     covs = S0 if isinstance(S0, (list, tuple)) else [S0]
+    prepared = policy.prepare(policy.get_params() if params is None else params)
     total = 0.0
     for m_start, S_start in zip(starts, covs):
-        for t, (_, _, c, v, _, _) in enumerate(
-                _steps(params, model, policy, cost, m_start, S_start, horizon, layout)):
-            total = total + (discount ** t) * objective(c, v, exploration)
+        value = expected_return_start(model, policy, cost, m_start, S_start, horizon, layout,
+                                      prepared, exploration, discount)
+        if value is None:   # a prepare() output of unusual structure: plain autograd
+            return expected_return_reference(params, model, policy, cost, m0, S0, horizon,
+                                             layout, exploration, discount)
+        total = total + value
     return total / len(starts)
 
 

@@ -48,7 +48,11 @@ class Cost(ABC):
         reverse mode (``forward(mz, Sz) -> (E[c], Var[c], cache)``,
         ``backward(cache, g_mean, g_var) -> (g_mz, g_Sz)``), or ``None`` (the rollout then
         differentiates :meth:`feature_moments` with autograd)."""
-        return None
+
+    def _feature_moments_reference(self, mz, Sz):
+        """Plain autograd statement of :meth:`feature_moments` (test oracle; default: the
+        method itself)."""
+        return self.feature_moments(mz, Sz)
 
     @abstractmethod
     def feature_cost(self, z):

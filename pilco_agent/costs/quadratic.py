@@ -93,6 +93,11 @@ class QuadraticCost(Cost):
         target, W = self.target_features, self.W
         return (lambda mz, Sz: quadratic_forward(mz, Sz, target, W)), quadratic_backward
 
+    def _feature_moments_reference(self, mz, Sz):
+        if type(self).feature_moments is not QuadraticCost.feature_moments:
+            return self.feature_moments(mz, Sz)
+        return quadratic_moments_reference(mz, Sz, self.target_features, self.W)
+
     def feature_cost(self, z):
         r = z - self.target_features
         return np.einsum("...i,ij,...j->...", r, self.W, r)

@@ -126,6 +126,11 @@ class SaturatingCost(Cost):
         target, W = self.target_features, self.W
         return (lambda mz, Sz: saturating_forward(mz, Sz, target, W)), saturating_backward
 
+    def _feature_moments_reference(self, mz, Sz):
+        if type(self).feature_moments is not SaturatingCost.feature_moments:
+            return self.feature_moments(mz, Sz)
+        return saturating_moments_reference(mz, Sz, self.target_features, self.W)
+
     def feature_cost(self, z):
         r = z - self.target_features
         return 1.0 - np.exp(-0.5 * np.einsum("...i,ij,...j->...", r, self.W, r))
