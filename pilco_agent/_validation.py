@@ -40,6 +40,17 @@ def as_float_array(value, name: str, ndim: int | None = None, shape: tuple | Non
     return arr
 
 
+def as_count(value, name: str, minimum: int = 0) -> int:
+    """An integer budget (``int``, numpy integer or integral float) ``>= minimum``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, float)):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
+    if isinstance(value, float) and not (np.isfinite(value) and value.is_integer()):
+        raise ValueError(f"{name} must be a whole number, got {value!r}")
+    if int(value) < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def check_mean_cov(m, S, dim: int | None = None, name: str = "input", psd_tol: float = 1e-6):
     """Validate a Gaussian ``N(m, S)``: ``m [D]``, ``S [D, D]`` symmetric PSD, finite.
 
@@ -71,6 +82,10 @@ def check_mean_cov(m, S, dim: int | None = None, name: str = "input", psd_tol: f
     return m, S
 
 
+#: largest magnitude accepted in training data (beyond it squared terms overflow float64)
+MAX_DATA_MAGNITUDE = 1e100
+
+
 def check_training_data(X, Y, input_dim: int | None = None, output_dim: int | None = None):
     """Validate training data ``X [N, D_in]``, ``Y [N, E]`` (finite, matching rows)."""
     X = as_float_array(X, "X", ndim=2)
@@ -80,6 +95,14 @@ def check_training_data(X, Y, input_dim: int | None = None, output_dim: int | No
                          f"{Y.shape[0]}")
     if X.shape[0] == 0:
         raise ValueError("X and Y must contain at least one data point")
+    if X.shape[1] == 0 or Y.shape[1] == 0:
+        raise ValueError(f"X and Y must have at least one column, got shapes {list(X.shape)} "
+                         f"and {list(Y.shape)}")
+    for arr, name in ((X, "X"), (Y, "Y")):
+        big = float(np.max(np.abs(arr)))
+        if big > MAX_DATA_MAGNITUDE:   # squares and variances would overflow inside the fits
+            raise ValueError(f"{name} has entries as large as {big:.3g}; rescale the data to "
+                             f"magnitudes below {MAX_DATA_MAGNITUDE:g}")
     if input_dim is not None and X.shape[1] != input_dim:
         raise ValueError(f"X must have {input_dim} columns, got {X.shape[1]}")
     if output_dim is not None and Y.shape[1] != output_dim:

@@ -30,7 +30,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-from pilco_agent._validation import as_float_array, check_mean_cov
+from pilco_agent._validation import as_count, as_float_array, check_mean_cov
 from pilco_agent.callbacks import Logger, make_callback
 from pilco_agent.costs import Cost, QuadraticCost, SaturatingCost
 from pilco_agent.evaluation import (dynamic_done, extended_horizon, fixed_length_done,
@@ -162,7 +162,15 @@ class PilcoAgent:
 
     def _setup(self, env) -> None:
         """Check the spaces, derive defaults from the env and build policy and cost."""
-        env = gym.make(env) if isinstance(env, str) else env
+        if isinstance(env, str):
+            try:
+                env = gym.make(env)
+            except gym.error.Error as exc:
+                raise ValueError(f"env {env!r} cannot be made: {exc}") from None
+        if not all(hasattr(env, a) for a in ("observation_space", "action_space", "reset",
+                                             "step")):
+            raise TypeError(f"env must be a Gymnasium environment or an environment id, got "
+                            f"{type(env).__name__}")
         obs_space, act_space = env.observation_space, env.action_space
         for name, space in (("observation", obs_space), ("action", act_space)):
             if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
@@ -347,10 +355,16 @@ class PilcoAgent:
             self._setup(env)
         if not self.is_setup:
             raise ValueError("no environment: pass env to PilcoAgent(...) or to learn(env)")
-        if total_timesteps is not None and int(total_timesteps) < 1:
-            raise ValueError(f"total_timesteps must be >= 1, got {total_timesteps}")
-        if n_iterations is not None and int(n_iterations) < 0:
-            raise ValueError(f"n_iterations must be >= 0, got {n_iterations}")
+        if total_timesteps is not None:
+            total_timesteps = as_count(total_timesteps, "total_timesteps", 1)
+        if n_iterations is not None:
+            n_iterations = as_count(n_iterations, "n_iterations", 0)
+        log_interval = as_count(log_interval, "log_interval", 0)
+        if checkpoint_dir is not None:
+            if not isinstance(checkpoint_dir, (str, os.PathLike)):
+                raise TypeError(f"checkpoint_dir must be a path, got "
+                                f"{type(checkpoint_dir).__name__}")
+            os.makedirs(checkpoint_dir, exist_ok=True)   # fail now, not after an iteration
         if csv_path is not None:
             self.logger.csv_path = str(csv_path)
         cb = make_callback(callback)
