@@ -255,10 +255,9 @@ def test_agent_learn_refuses_bad_arguments_before_learning(kind, value):
     if kind == "checkpoint_dir" and isinstance(value, str):
         value = 10                                           # a string is a valid folder name
     before = (a.iteration, a.num_timesteps)
-    with pytest.raises(DOCUMENTED) as info:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            a.learn(**{kind: value})
+    with pytest.raises(DOCUMENTED) as info, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a.learn(**{kind: value})
     msg = str(info.value)
     assert kind in msg or kind == "env", msg
     assert (a.iteration, a.num_timesteps) == before          # nothing ran
@@ -300,7 +299,7 @@ def test_env_step_fuzz(action):
         assert not valid, f"valid action {action!r} refused"
         return
     assert valid, f"invalid action accepted: {action!r}"
-    obs, reward, terminated, truncated, info = out
+    obs, reward = out[:2]
     assert obs.shape == (2,) and np.all(np.isfinite(obs)) and np.isfinite(reward)
 
 
