@@ -115,6 +115,14 @@ def flatten_prepared(prepared):
     return None
 
 
+def _scatter_add(target, index, values, unique):
+    """``target[index] += values``, accumulating repeated indices unless ``unique``."""
+    if unique:
+        target[index] += values
+    else:
+        np.add.at(target, index, values)
+
+
 def _add(a, b):
     return b if a is None else (a if b is None else a + b)
 
@@ -165,6 +173,10 @@ class _Engine:
         self.A = [int(a) for a in layout.angle_dims]
         self.pi = np.array(layout.policy_inputs, dtype=int)
         self.mi = np.array(layout.model_inputs, dtype=int)
+        pi, mi = self.pi, self.mi
+        self.unique = len(set(pi.tolist())) == pi.size and len(set(mi.tolist())) == mi.size
+        self.ix_mm, self.ix_pp = np.ix_(mi, mi), np.ix_(pi, pi)
+        self.ix_xm = np.ix_(np.arange(self.D), mi)
         self.fast_policy = type(policy).moments is Policy.moments
         self.u_max = np.asarray(policy.u_max, float)
         self.cost, self.exploration, self.discount = cost, float(exploration), discount
@@ -228,9 +240,9 @@ class _Engine:
         gmj = np.zeros(F + U)
         gSj = np.zeros((F + U, F + U))
         if gmm is not None:
-            np.add.at(gmj, mi, gmm)
-        np.add.at(gSj, (mi[:, None], mi[None, :]), gSm)
-        np.add.at(gSj, (np.arange(D)[:, None], mi[None, :]), gSxm)
+            _scatter_add(gmj, mi, gmm, self.unique)
+        _scatter_add(gSj, self.ix_mm, gSm, self.unique)
+        _scatter_add(gSj, self.ix_xm, gSxm, self.unique)
         gmz = gmj[:F].copy()
         gSz = gSj[:F, :F].copy()
         gmu = _add(gmj[F:], gmu_u)
@@ -244,10 +256,10 @@ class _Engine:
             grads = pol_vjp([gmu, gSu, gC_pu])
         gmp, gSp_pol, g_leaves = grads[0], grads[1], grads[2:]
         gSp = _add(gSp, gSp_pol)
-        np.add.at(gSz, (slice(None), pi), gSz_p)
+        _scatter_add(gSz, (slice(None), pi), gSz_p, self.unique)
         if gmp is not None:
-            np.add.at(gmz, pi, gmp)
-        np.add.at(gSz, (pi[:, None], pi[None, :]), gSp)
+            _scatter_add(gmz, pi, gmp, self.unique)
+        _scatter_add(gSz, self.ix_pp, gSp, self.unique)
         return gm, gS, gmz, gSz, g_leaves
 
     # -- the cost ----------------------------------------------------------------------------

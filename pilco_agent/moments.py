@@ -186,9 +186,14 @@ def _af_backward(cache, gmz, gSz, gCxz=None):
     gEc = gmz[c] + np.sum(gCx_sin * SxA, axis=0)
     gSxA = gCx_sin * Ec[None, :] - gCx_cos * Es[None, :]
     gmA, gSA = _trig_backward(terms, gEs, gEc, gSz[s, s], gSz[c, c], gSz[s, c] + gSz[c, s].T)
-    np.add.at(gS, (slice(None), A), gSxA)
-    np.add.at(gm, A, gmA)
-    np.add.at(gS, (np.asarray(A)[:, None], np.asarray(A)[None, :]), gSA)
+    if len(set(A)) == len(A):
+        gS[:, A] += gSxA
+        gm[A] += gmA
+        gS[np.ix_(A, A)] += gSA
+    else:                                           # repeated angle dimensions accumulate
+        np.add.at(gS, (slice(None), A), gSxA)
+        np.add.at(gm, A, gmA)
+        np.add.at(gS, (np.asarray(A)[:, None], np.asarray(A)[None, :]), gSA)
     return gm, gS
 
 
