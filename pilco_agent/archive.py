@@ -403,8 +403,9 @@ class _Checker:
 
 
 def _settings_schema(ck: _Checker, s: dict, where: str) -> None:
-    """Types of the constructor settings the agent stores (unknown keys: any plain JSON; the
-    agent's constructor refuses names it does not take)."""
+    """Types of the constructor settings the agent stores, with no tighter ranges than the
+    constructor accepts (an agent must always be able to load its own archive); keys the
+    constructor does not take are refused."""
     from pilco_agent.agent import PilcoAgent
     params = inspect.signature(PilcoAgent.__init__).parameters
     for k in s:
@@ -412,16 +413,16 @@ def _settings_schema(ck: _Checker, s: dict, where: str) -> None:
             ck.fail(f"{where}.{k}", "a setting the agent takes", k)
     checks = {
         "horizon": lambda v, w: ck.int(v, w, 1, none=True),
-        "max_horizon": lambda v, w: ck.int(v, w, 1, none=True),
+        "max_horizon": lambda v, w: ck.int(v, w, 0, none=True),
         "n_random_trials": lambda v, w: ck.int(v, w, 1),
         "n_iterations": lambda v, w: ck.int(v, w, 1),
         "opt_max_iter": lambda v, w: ck.int(v, w, 0),
-        "opt_restarts": lambda v, w: ck.int(v, w, 0),
+        "opt_restarts": lambda v, w: ck.int(v, w),
         "evaluation": lambda v, w: ck.str(v, w, {"fixed", "dynamic"}),
         "eps_eval": lambda v, w: ck.num(v, w),
-        "horizon_extension": lambda v, w: ck.num(v, w, 0.0),
+        "horizon_extension": lambda v, w: ck.num(v, w),
         "exploration": lambda v, w: ck.num(v, w),
-        "discount": lambda v, w: ck.num(v, w, positive=True),
+        "discount": lambda v, w: ck.num(v, w),
         "angle_dims": lambda v, w: v is None or ck.indices(v, w, 2 ** 31),
         "initial_mean": lambda v, w: ck.vector(v, w, none=True),
         "initial_cov": lambda v, w: v is None or ck.matrix(v, w, len(v) if isinstance(v, list)
@@ -454,7 +455,7 @@ def validate_meta(meta: dict, arrays: dict, path="archive") -> None:
     ck.plain(meta, "archive")
     _settings_schema(ck, ck.dict(meta["settings"], "settings"), "settings")
     ck.int(meta["seed"], "seed", 0, none=True)
-    ck.int(meta["verbose"], "verbose", 0, 2)
+    ck.int(meta["verbose"], "verbose")
     # layout
     lay = ck.dict(meta["layout"], "layout", required=(
         "state_dim", "action_dim", "angle_dims", "policy_inputs", "model_inputs"))

@@ -427,3 +427,19 @@ def test_array_manifest_mismatches_are_named(tmp_path_factory):
     arrays["data/states"][0, 0] = np.nan
     meta["arrays"]["data/states"]["dtype"] = "float64"
     expect_archive_error(tmp_path_factory, pack(meta, arrays), match="NaN")
+
+
+def test_unusual_but_accepted_settings_round_trip(tmp_path):
+    """The validator is never stricter than the constructor: an agent can always load its own
+    archive (here one that has not learned yet: empty data, no model)."""
+    m, S = np.array([0.0, 0.1]), 0.02 * np.eye(2)
+    agent = PilcoAgent("linear", gym.make("pilco/PendulumODE-v0"), seed=7, verbose=3,
+                       discount=0.0, horizon_extension=-1.0, max_horizon=0, opt_restarts=0,
+                       opt_max_iter=0, evaluation="dynamic", eps_eval=-0.5, exploration=-0.2,
+                       angle_dims=(np.int64(1),), initial_mean=m, initial_cov=S,
+                       extra_initial_states=[(m + 0.1, S)])
+    agent.save(tmp_path / "a.zip")
+    loaded = PilcoAgent.load(tmp_path / "a.zip")
+    assert loaded.settings["extra_initial_states"] == [[[0.1, 0.2], (S).tolist()]]
+    assert loaded.states.shape == (0, 2) and loaded.model is None and loaded.verbose == 3
+    np.testing.assert_array_equal(loaded.m0, m)
