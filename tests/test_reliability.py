@@ -165,6 +165,12 @@ def make_env(**kw):
 
 
 TINY = {"horizon": 8, "opt_max_iter": 4, "dynamics_kwargs": {"n_restarts": 0, "max_iter": 30}}
+MODEL_KWARGS = {"gp": {"n_restarts": 0, "max_iter": 30}, "pbp": {"hidden": (10,), "epochs": 5},
+                "cp": {"n_restarts": 0, "max_iter": 20}}
+
+
+def tiny(dynamics):
+    return {**TINY, "dynamics": dynamics, "dynamics_kwargs": MODEL_KWARGS[dynamics]}
 
 
 def test_failed_save_leaves_previous_archive_and_no_temp_file(tmp_path, monkeypatch):
@@ -242,8 +248,9 @@ def _healthy(agent, n_iter):
     assert np.all(np.isfinite(agent.policy.get_params()))
 
 
-def test_duplicate_transitions_learning_goes_on():
-    a = PilcoAgent("linear", make_env(), seed=4, **TINY)
+@pytest.mark.parametrize("dynamics", sorted(MODEL_KWARGS))
+def test_duplicate_transitions_learning_goes_on(dynamics):
+    a = PilcoAgent("linear", make_env(), seed=4, **tiny(dynamics))
     a.learn(n_iterations=1)
     k = a.n_trials
     for name in ("states", "actions", "next_states"):       # every transition twice
@@ -267,16 +274,18 @@ class StuckPendulum(gym.Wrapper):
         return self._obs.copy(), r, term, trunc, info
 
 
-def test_stuck_pendulum_constant_data_learning_goes_on():
-    a = PilcoAgent("linear", StuckPendulum(make_env()), seed=5, **TINY)
+@pytest.mark.parametrize("dynamics", sorted(MODEL_KWARGS))
+def test_stuck_pendulum_constant_data_learning_goes_on(dynamics):
+    a = PilcoAgent("linear", StuckPendulum(make_env()), seed=5, **tiny(dynamics))
     a.learn(n_iterations=2)
     assert np.all(a.next_states == a.states)              # targets are all exactly zero
     _healthy(a, 2)
 
 
-def test_extreme_actions_learning_goes_on():
+@pytest.mark.parametrize("dynamics", sorted(MODEL_KWARGS))
+def test_extreme_actions_learning_goes_on(dynamics):
     # a torque 20x the default (the pendulum spins through many turns in a trial) ...
-    a = PilcoAgent("linear", make_env(u_max=50.0), seed=6, **TINY)
+    a = PilcoAgent("linear", make_env(u_max=50.0), seed=6, **tiny(dynamics))
     a.learn(n_iterations=1)
     assert np.max(np.abs(a.states[:, 0])) > 10           # fast spinning data
     # ... and a policy pushed deep into saturation before the next search
