@@ -42,7 +42,7 @@ from pilco_agent.moments import angle_features_reference, sin_gain_reference, sq
 from pilco_agent.propagation import expected_return
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_gp_moments import naive_moments  # noqa: E402
+from bench_gp_moments import naive_moments
 
 
 def naive_mean_moments(m, S, Z, beta, ell):
@@ -164,9 +164,9 @@ def bench_size(N, args):
         assert abs(J - J_ref) <= 1e-8 * abs(J_ref), (name, J, J_ref)
         assert np.linalg.norm(g - g_ref) <= 1e-6 * np.linalg.norm(g_ref), name
     times = {}
-    for name in variants:
+    for name, f in variants.items():
         reps = args.naive_repeats if name == "naive" else args.repeats
-        times[name] = (median_time(lambda f=variants[name]: f(p), reps),
+        times[name] = (median_time(lambda f=f: f(p), reps),
                        median_time(lambda vg=vgs[name]: vg(p), reps),
                        count_nodes(lambda vg=vgs[name]: vg(p)))
     base = times["naive"]

@@ -16,7 +16,9 @@ pass that chains the numpy VJP kernels of the pieces (:mod:`pilco_agent.moments`
 network's ``se_moments``) and the model's ``predict_moments`` stay black boxes differentiated by
 autograd: each call is traced on its own (a handful of nodes, :func:`_traced_call`) and pulled
 back inside the hand-written pass. So any model or policy that autograd can differentiate works;
-costs without a kernel are traced the same way. The VJPs are first order only.
+costs without a kernel are traced the same way. The VJPs are first order only, and gradients
+flow to the start ``(m0, S0)``, the features and the arrays of ``policy.prepare(params)`` only:
+the model's and the cost's own parameters are constants here (as they are in policy search).
 
 ``propagate_reference`` and ``expected_return_reference`` are the plain ``autograd.numpy``
 statements of the same maths (with the ``*_reference`` pieces); ``tests/test_fast_vjp.py``
@@ -228,7 +230,7 @@ class _Engine:
     def step_backward(self, cache, gm1, gS1, gmu_u=None, gS_u=None):
         """Cotangents of ``(m', S', mu_u, S_u)`` -> ``(gm, gS, gmz, gSz, g_leaves)``."""
         pol_vjp, sq, X1, Sp_j, Sz_p, mod_vjp, X2, Sm_j, Sxm = cache
-        pi, mi, D, F, U = self.pi, self.mi, self.D, self.F, self.U
+        pi, mi, F, U = self.pi, self.mi, self.F, self.U
         gT = 0.5 * (gS1 + gS1.T)
         gm = gm1.copy()
         gS = gT.copy()
