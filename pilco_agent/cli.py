@@ -303,7 +303,9 @@ def _summary_markdown(runs) -> str:
             "|---|---|---|---|---|---|---|---|---|"]
     for name, a in agg.items():
         fs, J = a["first_success_seconds"], a["J"]
-        rows.append(f"| {name} | {a['n_runs']} | {fmt(a['interaction_seconds']['median'], '.0f')}"
+        runs_cell = f"{a['n_runs']}" + (f" ({a['n_errors']} ended by an error)"
+                                         if a["n_errors"] else "")
+        rows.append(f"| {name} | {runs_cell} | {fmt(a['interaction_seconds']['median'], '.0f')}"
                     f" s | {fmt(a['success_rate'])} | {fmt(a['completion_time']['median'])} s |"
                     f" {fmt(fs['median'], '.1f')} s [{fmt(fs['q25'], '.1f')}, "
                     f"{fmt(fs['q75'], '.1f')}] | "

@@ -273,3 +273,18 @@ def test_bad_backend_and_missing_scheduler(tmp_path):
         run_experiment(exp, tmp_path / "r.jsonl", backend="mpi")
     with pytest.raises(ValueError, match="scheduler"):
         run_experiment(exp, tmp_path / "r.jsonl", backend="dask", progress=False)
+
+
+def test_a_failing_run_is_recorded_and_the_sweep_goes_on(tmp_path):
+    broken = AgentSpec("pilco-pbp-full", {**PILCO_FAST, "dynamics_kwargs": {"epochs": 0}},
+                       n_iterations=1, name="broken")   # the model refuses epochs=0 in learn
+    exp = Experiment([broken, tiny_spec("ppo", budget=40, eval_every=40)], seeds=[0],
+                     eval_episodes=1)
+    runs = run_experiment(exp, tmp_path / "r.jsonl", backend="serial", progress=False)
+    bad, good = runs
+    assert bad["error"].startswith("ValueError") and "epochs" in bad["error"]
+    assert bad["evaluations"] == [] and good["error"] is None
+    agg = aggregate(runs)
+    assert agg["broken"]["n_errors"] == 1 and agg["broken"]["success_rate"] == 0.0
+    assert agg["ppo"]["n_errors"] == 0
+    assert len(ResultStore(tmp_path / "r.jsonl").keys()) == 2   # done: not retried on rerun

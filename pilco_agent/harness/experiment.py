@@ -188,7 +188,9 @@ def run_task(task: dict) -> dict:
     The record holds the task, ``evaluations`` (each: ``timesteps``, ``trials``,
     ``interaction_seconds``, ``success_rate``, ``J_mean``, ``completion_time``, ``episodes``),
     ``timesteps``/``interaction_seconds`` of training, ``wall_seconds`` (training plus
-    evaluation), ``history`` (PILCO's per-iteration records) and ``diagnostics``.
+    evaluation), ``history`` (PILCO's per-iteration records), ``diagnostics`` and ``error``
+    (``None``, or the exception that ended training early: the run is kept with the
+    evaluations it had, and counts as done).
     """
     with _SingleThreaded():
         return _run_task(task)
@@ -215,27 +217,39 @@ def _run_task(task: dict) -> dict:
                                    keep_grids=task["keep_grids"])
         cb = pilco_eval_callback(schedule, t0, snaps)
         if task["n_iterations"] is not None:
-            agent.learn(n_iterations=task["n_iterations"], callback=cb)
+            error = _guarded(agent.learn, task, n_iterations=task["n_iterations"], callback=cb)
         else:
-            agent.learn(total_timesteps=task["budget"], callback=cb)
+            error = _guarded(agent.learn, task, total_timesteps=task["budget"], callback=cb)
         record["history"] = agent.history
         record["timesteps"] = int(agent.num_timesteps)
         record["trials"] = int(agent.n_trials)
         record["diagnostics"] = snaps.result() if snaps is not None else None
     else:
         cb = sb3_eval_callback(schedule, task["eval_every"], t0)
-        agent.learn(total_timesteps=task["budget"], callback=cb)
+        error = _guarded(agent.learn, task, total_timesteps=task["budget"], callback=cb)
         record["history"] = []
         record["timesteps"] = int(agent.num_timesteps)
         record["trials"] = int(cb.episodes + int(cb.in_progress))
         record["diagnostics"] = None
     env.close()
+    record["error"] = error
     record["interaction_seconds"] = record["timesteps"] * dt
     record["dt"] = dt
     record["evaluations"] = schedule.evaluations
     record["wall_seconds"] = time.perf_counter() - t0
     record["seconds_eval"] = schedule.seconds_eval
     return _jsonable(record)
+
+
+def _guarded(learn, task, **kwargs):
+    """Run ``learn``; an exception ends the run (recorded, with the evaluations so far) instead
+    of the whole sweep. Returns the error text or ``None``."""
+    try:
+        learn(**kwargs)
+    except Exception as exc:  # noqa: BLE001 - any failure of one run is data, not a crash
+        logger.warning("run %s failed: %s: %s", task["key"], type(exc).__name__, exc)
+        return f"{type(exc).__name__}: {exc}"
+    return None
 
 
 class ResultStore:

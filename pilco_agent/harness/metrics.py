@@ -13,7 +13,8 @@ trials (training episodes, random ones included) to the first successful evaluat
 wall clock.
 
 Over seeds (:func:`aggregate`): success rate (mean over runs of the final evaluation's success
-fraction), median and quartiles of ``J``, completion time and seconds to the first success
+fraction; a run that failed before any evaluation counts as 0), the number of runs that ended
+with an error, median and quartiles of ``J``, completion time and seconds to the first success
 (those over the runs that have them), and :func:`learning_curve` (success rate and ``J`` against
 seconds of interaction; a run counts with its latest evaluation at or before each time, and as
 a failure before its first evaluation).
@@ -95,10 +96,14 @@ def aggregate(runs: list[dict], threshold: float = SUCCESS_THRESHOLD) -> dict:
     """Run records -> ``{agent: figures over its seeds}`` (see the module docstring)."""
     out = {}
     for agent in sorted({r["agent"] for r in runs}, key=_agent_order):
-        rs = [run_summary(r, threshold) for r in runs if r["agent"] == agent]
-        rates = [s["final_success_rate"] for s in rs if s["final_success_rate"] is not None]
+        mine = [r for r in runs if r["agent"] == agent]
+        rs = [run_summary(r, threshold) for r in mine]
+        # a run without any evaluation (it failed before the first) counts as a failure
+        rates = [0.0 if s["final_success_rate"] is None else s["final_success_rate"]
+                 for s in rs]
         out[agent] = {
             "n_runs": len(rs),
+            "n_errors": sum(1 for r in mine if r.get("error")),
             "success_rate": float(np.mean(rates)) if rates else None,
             "runs_solved": float(np.mean([s["first_success_seconds"] is not None for s in rs])),
             "J": _quartiles(s["final_J"] for s in rs),

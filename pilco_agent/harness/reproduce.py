@@ -257,7 +257,7 @@ def _table_4_2(agg, exp, pilco_labels, sb3_labels, P) -> str:
         th = THESIS_TABLE_4_2.get(_thesis_name(m)) if m in pilco_labels else None
         ref = f"{th[0]:.2f} / {th[1]:.2f} s / {th[2]:.2f}" if th else "-"
         rows.append(
-            f"| {m} | {budget} | {a['n_runs']} | {fmt(a['success_rate'])} | "
+            f"| {m} | {budget} | {_runs_cell(a)} | {fmt(a['success_rate'])} | "
             f"{fmt(a['completion_time']['median'], '.2f')} s | "
             f"{fmt(fs['median'], '.1f')} s [{fmt(fs['q25'], '.1f')}, {fmt(fs['q75'], '.1f')}] "
             f"({fmt(a['runs_solved'])} of runs) | "
@@ -265,6 +265,10 @@ def _table_4_2(agg, exp, pilco_labels, sb3_labels, P) -> str:
             f"{fmt(J['median'])} [{fmt(J['q25'])}, {fmt(J['q75'])}] | "
             f"{fmt(a['wall_seconds']['median'], '.0f')} s | {ref} |")
     return "\n".join(rows)
+
+
+def _runs_cell(a) -> str:
+    return f"{a['n_runs']}" + (f" ({a['n_errors']} ended by an error)" if a["n_errors"] else "")
 
 
 def _ratio_table(ratios) -> str:
@@ -312,5 +316,11 @@ def _report(t41, t42, ratio_md, files, exp, P, runs) -> str:
         + "; ".join(f"{m}: {', '.join(v)}" for m, v in THESIS_FIG.items()) + ".", "",
     ]
     lines += [f"- ![{n}]({n})" if n.endswith(".png") else f"- [{n}]({n})" for n in names]
+    failed = [r for r in runs if r.get("error")]
+    if failed:
+        lines += ["", "## Runs that ended with an error", "",
+                  "Kept with the evaluations they had (a run without any counts as a failure):",
+                  ""]
+        lines += [f"- `{r['key']}`: {r['error']}" for r in failed]
     lines.append("")
     return "\n".join(lines)
