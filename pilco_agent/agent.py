@@ -91,7 +91,11 @@ class PilcoAgent:
         evaluation: ``"fixed"`` (Algorithm 3) or ``"dynamic"`` (Algorithm 4, ``eps_eval``).
         horizon_extension: growth factor when the target is reached early (0.5; 0 disables),
             ``max_horizon`` its cap (default 1.5 x horizon).
-        opt_max_iter, opt_restarts: L-BFGS budget per policy search and random restarts.
+        opt_max_iter, opt_restarts: L-BFGS iterations per policy search (100) and the number
+            of extra searches from fresh random policies (1), made in every iteration until
+            the first successful trial (always, for envs without a success measure); the best
+            policy of all searches is kept. The restarts are what gets the pendulum out of
+            the local optimum of a late swing-up.
         exploration: ``b`` of eq. 3.10 (``E[c] + b sd[c]``; negative explores); ``discount``.
         seed: seeds every random choice (trials, model restarts, policy initialisation).
         verbose: 0 silent, 1 one line per iteration, 2 more detail.
@@ -102,7 +106,7 @@ class PilcoAgent:
                  initial_mean=None, initial_cov=None, extra_initial_states=None,
                  n_random_trials: int = 1, n_iterations: int = 10, evaluation: str = "fixed",
                  eps_eval: float = 0.1, horizon_extension: float = 0.5, max_horizon=None,
-                 opt_max_iter: int = 50, opt_restarts: int = 0, exploration: float = 0.0,
+                 opt_max_iter: int = 100, opt_restarts: int = 1, exploration: float = 0.0,
                  discount: float = 1.0, seed=None, verbose: int = 0):
         if evaluation not in ("fixed", "dynamic"):
             raise ValueError(f"evaluation must be 'fixed' or 'dynamic', got {evaluation!r}")
@@ -154,6 +158,11 @@ class PilcoAgent:
         self.history: list[dict] = []
         if env is not None:
             self._setup(env)
+
+    @property
+    def solved(self) -> bool:
+        """Whether any trial so far was a success (:func:`pilco_agent.metrics.is_success`)."""
+        return any(r.get("success") for r in self.history)
 
     # ------------------------------------------------------------------ setup
     @property
@@ -421,7 +430,8 @@ class PilcoAgent:
             self._initialize_policy()
         m0, S0 = self._starts()
         res = optimize_policy(model, self.policy, self.cost, m0, S0, self.horizon, self.layout,
-                              max_iter=s["opt_max_iter"], n_restarts=s["opt_restarts"],
+                              max_iter=s["opt_max_iter"],
+                              n_restarts=0 if self.solved else s["opt_restarts"],
                               exploration=s["exploration"], discount=s["discount"],
                               rng=self.rng, init_kwargs=self._policy_init_kwargs())
         t2 = time.perf_counter()
