@@ -352,10 +352,10 @@ class PendulumODEEnv(gym.Env):
         return {"cost": cost, "tip_distance": d, "torque": float(self.last_torque)}
 
     def _check_action(self, action) -> float:
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be a number array of shape (1,), got "
+        try:   # refuses strings, datetimes, complex and object arrays, not only non-numbers
+            a = as_float_array(action, "action", allow_nonfinite=True)
+        except TypeError:
+            raise ValueError(f"action must be a real number array of shape (1,), got "
                              f"{type(action).__name__} {action!r}") from None
         if a.shape not in ((1,), ()):
             raise ValueError(f"action must have shape (1,) (one torque), got shape {a.shape}")

@@ -303,10 +303,6 @@ def test_env_step_fuzz(action):
     assert obs.shape == (2,) and np.all(np.isfinite(obs)) and np.isfinite(reward)
 
 
-@pytest.mark.xfail(strict=True, reason="envs/pendulum.py PendulumODEEnv._check_action converts "
-                   "with np.asarray(action, dtype=float64), which parses numeric strings, "
-                   "takes datetimes as numbers and drops imaginary parts; "
-                   "using _validation.as_float_array(action, 'action') would refuse them")
 @pytest.mark.parametrize("action", ["1.0", ["1.0"], np.array(["0.5"]),
                                     np.array(["2020-01-01"], dtype="datetime64[D]"),
                                     np.array([1 + 1j])])
