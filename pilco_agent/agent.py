@@ -419,6 +419,20 @@ class PilcoAgent:
         return self
 
     def _iteration(self) -> dict:
+        """One iteration; if anything in it fails (a NaN observation, a rollout whose
+        covariance broke, an interrupt), the agent is restored to the state before it (policy,
+        counters, horizon, random state; the data are only appended at the very end)."""
+        saved = (self.policy.get_params(), self.iteration, self.done, self.J_prev,
+                 self.horizon, self.rng.bit_generator.state)
+        try:
+            return self._iteration_unsafe()
+        except BaseException:
+            params, self.iteration, self.done, self.J_prev, self.horizon, rng_state = saved
+            self.policy.set_params(params)
+            self.rng.bit_generator.state = rng_state
+            raise
+
+    def _iteration_unsafe(self) -> dict:
         """Fit, search, evaluate, run a trial; returns the iteration's record."""
         s = self.settings
         X, Y = self.training_data()

@@ -166,7 +166,8 @@ def test_nan_observation_is_refused_and_learned_state_kept(trained):
     with pytest.raises(ValueError, match="non-finite observation"):
         a.learn(n_iterations=1)
     np.testing.assert_array_equal(a.states, states)
-    assert a.n_trials == 2
+    np.testing.assert_array_equal(a.policy.get_params(), params)
+    assert a.n_trials == 2 and a.iteration == 1
 
 
 def test_unsupported_spaces_and_mismatched_costs():
