@@ -18,7 +18,22 @@ import numpy as np
 from joblib import Parallel, delayed
 
 
-def run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs):
+def run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_after_success):
+    """One seeded run; an exception is recorded in the result, not raised (a sweep must not
+    lose its finished runs to one failure)."""
+    import traceback
+    try:
+        return _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs,
+                        stop_after_success)
+    except Exception as exc:  # noqa: BLE001 - reported per run
+        return {"seed": seed, "dynamics": dynamics, "dynamics_kwargs": dynamics_kwargs,
+                "agent_kwargs": agent_kwargs, "iterations": iterations, "success": False,
+                "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(),
+                "first_success_iteration": None, "interaction_s_to_success": None,
+                "final_success": False, "trial_returns": [], "wall_clock_s": float("nan")}
+
+
+def _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_after_success):
     from threadpoolctl import threadpool_limits
 
     import gymnasium as gym
@@ -31,7 +46,12 @@ def run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs):
         env = gym.make("pilco/PendulumODE-v0")
         agent = PilcoAgent("rbf", env, dynamics=dynamics, dynamics_kwargs=dynamics_kwargs,
                            seed=seed, **agent_kwargs)
-        agent.learn(n_iterations=iterations)
+        stop = None
+        if stop_after_success is not None:
+            def stop(agent, record):
+                first = next((r["iteration"] for r in agent.history if r["success"]), None)
+                return first is None or record["iteration"] < first + stop_after_success
+        agent.learn(n_iterations=iterations, callback=stop)
         wall = time.perf_counter() - t0
     hist = agent.history
     first = next((r for r in hist if r["success"]), None)
@@ -63,27 +83,36 @@ def main():
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", default=None)
+    p.add_argument("--stop-after-success", type=int, default=None,
+                   help="end a run this many iterations after its first success (saves time; "
+                        "the success-within-budget figures are unchanged)")
     a = p.parse_args()
     dkw, akw = json.loads(a.dynamics_kwargs), json.loads(a.agent_kwargs)
     out = a.out or f"out/bench_agent_{a.dynamics}.jsonl"
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    key = json.dumps([a.dynamics, dkw, akw, a.iterations], sort_keys=True)
+    key = json.dumps([a.dynamics, dkw, akw, a.iterations, a.stop_after_success], sort_keys=True)
     done = {}
     if os.path.exists(out):
         for line in open(out):
             r = json.loads(line)
             if json.dumps([r["dynamics"], r["dynamics_kwargs"], r["agent_kwargs"],
-                           r["iterations"]], sort_keys=True) == key:
+                           r["iterations"], r.get("stop_after_success")],
+                          sort_keys=True) == key and "error" not in r:
                 done[r["seed"]] = r
     seeds = [s for s in range(a.first_seed, a.first_seed + a.seeds) if s not in done]
     print(f"{len(done)} runs already in {out}; running seeds {seeds}", flush=True)
     results = list(done.values())
     gen = Parallel(n_jobs=a.jobs, return_as="generator_unordered")(
-        delayed(run_one)(s, a.dynamics, dkw, a.iterations, akw) for s in seeds)
+        delayed(run_one)(s, a.dynamics, dkw, a.iterations, akw, a.stop_after_success)
+        for s in seeds)
     for r in gen:
+        r["stop_after_success"] = a.stop_after_success
         with open(out, "a") as fh:
             fh.write(json.dumps(r) + "\n")
         results.append(r)
+        if "error" in r:
+            print(f"seed {r['seed']:3d}: FAILED {r['error']}", flush=True)
+            continue
         print(f"seed {r['seed']:3d}: success={r['success']} first at iteration "
               f"{r['first_success_iteration']} ({r['interaction_s_to_success']} s), final "
               f"success={r['final_success']}, J trials {np.round(r['trial_returns'], 1)}, "
@@ -92,14 +121,16 @@ def main():
     n_ok = sum(r["success"] for r in results)
     its = [r["first_success_iteration"] for r in results if r["success"]]
     secs = [r["interaction_s_to_success"] for r in results if r["success"]]
-    print(f"\n{a.dynamics} {dkw}: success {n_ok}/{len(results)} within {a.iterations} "
+    n_err = sum("error" in r for r in results)
+    print(f"\n{a.dynamics} {dkw}: {n_err} run(s) failed with an error; success {n_ok}/{len(results)} within {a.iterations} "
           f"iterations; final-trial success {sum(r['final_success'] for r in results)}/"
           f"{len(results)}")
     if its:
         print(f"learning trials to first success: median {np.median(its):.1f}, worst "
               f"{max(its)}; interaction to first success: median {np.median(secs):.1f} s, "
               f"worst {max(secs):.1f} s")
-    print(f"wall clock per run: median {np.median([r['wall_clock_s'] for r in results]) / 60:.1f}"
+    print(f"wall clock per run: median "
+          f"{np.nanmedian([r['wall_clock_s'] for r in results]) / 60:.1f}"
           f" min (jobs={a.jobs} on this machine)")
 
 
