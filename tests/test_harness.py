@@ -169,6 +169,7 @@ def tiny_runs():
 def test_every_agent_kind_gives_well_formed_results(tiny_runs, kind):
     r = tiny_runs[kind]
     json.dumps(r)                                            # JSON-able as stored
+    assert r["error"] is None
     assert r["agent"] == kind and r["seed"] == 0 and r["dt"] == pytest.approx(0.1)
     evs = r["evaluations"]
     if kind.startswith("pilco"):
@@ -210,7 +211,7 @@ def serial_runs(tmp_path_factory):
 
 def test_seeds_matter_and_runs_are_reproducible(serial_runs):
     a = {(r["agent"], r["seed"]): r for r in serial_runs}
-    assert len(a) == 4
+    assert len(a) == 4 and all(r["error"] is None and r["evaluations"] for r in serial_runs)
     assert a[("pilco-gp", 0)]["history"][0]["predicted_return"] != \
         a[("pilco-gp", 1)]["history"][0]["predicted_return"]
     assert a[("sac", 0)]["evaluations"][-1]["J_mean"] != a[("sac", 1)]["evaluations"][-1]["J_mean"]
