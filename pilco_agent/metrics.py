@@ -45,7 +45,7 @@ def completion_time(distances, dt: float, goal_radius: float = GOAL_RADIUS):
         return None
     outside = np.nonzero(~inside)[0]
     first = 0 if outside.size == 0 else int(outside[-1]) + 1
-    return (first + 1) * dt
+    return round((first + 1) * dt, 10)   # no float noise such as 2.2000000000000003
 
 
 def cumulative_cost(costs) -> float:

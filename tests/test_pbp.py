@@ -15,6 +15,8 @@ import autograd
 import autograd.numpy as anp
 import numpy as np
 import pytest
+
+import pilco_agent.models._pbp_moments as pm
 from scipy.special import ndtr
 
 from pilco_agent.models.base import DynamicsModel, NotFittedError
@@ -205,10 +207,18 @@ def test_gaussian_inputs_against_mc(trained_2x50, sd):
         assert abs(off) < 0.15 * np.sqrt(cov[0, 0] * cov[1, 1])
         se_C = np.sqrt(np.outer(np.diag(S), np.diag(cov)) / n)
         assert np.all(np.abs(Co - C) < 5 * se_C + 0.1 * np.abs(C).max())
+        # the thesis' factorised pass itself (eqs. 2.62-2.67) under-estimates ...
+        xm, xs_, _, ys = model._stats
+        _, vo, _ = pm.propagate_diagonal(model._layers, (X[i] - xm) / xs_,
+                                         S / np.outer(xs_, xs_))
+        assert np.all(vo * ys ** 2 / np.diag(cov) < 0.7)
+        # ... and the model's "diagonal" mode repairs the joint consistency with its Stein C
+        # (S_out >= C^T S^-1 C), which recovers part of the missing variance, never less
         model.propagation = "diagonal"
-        _, Sd, _ = model.predict_moments(X[i], S)
-        assert np.all(np.diag(Sd) / np.diag(cov) < 0.7)      # the factorised pass under-estimates
-        assert Sd[0, 1] == 0.0
+        _, Sd, Cd = model.predict_moments(X[i], S)
+        assert np.all(np.diag(Sd) >= vo * ys ** 2 * (1 - 1e-12))
+        joint = np.block([[S, Cd], [Cd.T, Sd]])
+        assert np.linalg.eigvalsh(joint).min() > -1e-9 * np.abs(joint).max()
         model.propagation = "full"
 
 

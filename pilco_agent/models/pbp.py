@@ -33,7 +33,10 @@ the outputs of a Gaussian *input* are correlated through that shared input; the 
 propagation computes that cross term.
 
 Gaussian inputs (:meth:`PBPModel.predict_moments`): ``propagation="diagonal"`` is the thesis'
-factorised forward pass (eqs. 2.62-2.67 corrected), ``"full"`` the covariance-aware
+factorised forward pass (eqs. 2.62-2.67 corrected; its output covariance is then made jointly
+consistent with the Stein cross-covariance, ``S >= C^T S_in^-1 C``, without which the thesis'
+variances are impossible together with ``C`` and a rollout's covariance stops being PSD; see
+``_consistent_output_cov``), ``"full"`` the covariance-aware
 propagation of :mod:`pilco_agent.models._pbp_moments`; ``"full"`` is the default because it is
 the one that agrees with Monte Carlo (see ``benchmarks/bench_pbp_moments.py``).
 """
@@ -315,6 +318,24 @@ class _ADFTrainer:
         net.b_lam = np.where(good, b_lam, net.b_lam)
 
 
+def _consistent_output_cov(v_out, K, S_in):
+    """Output covariance for the diagonal propagation that is jointly possible with ``K``.
+
+    The thesis' factorised pass gives variances ``v_out [E]`` that can be smaller than the part
+    ``K^T S_in^-1 K`` that the cross-covariance ``K = Cov[x, f] [D, E]`` alone implies; the
+    joint covariance of ``[x, f]`` is then not positive semi-definite and a rollout breaks
+    (seen at the second step on the pendulum). We keep the explained part (with its cross-output
+    terms) and add the unexplained remainder of each variance, floored at 0:
+    ``S = K^T S_in^-1 K + diag(max(v_out - diag(K^T S_in^-1 K), 0))``, so ``S - K^T S_in^-1 K``
+    is PSD and each variance is ``max(v_out, explained)``.
+    """
+    D = anp.shape(S_in)[0]
+    jitter = 1e-10 * anp.trace(S_in) / D + 1e-12      # S_in = 0 (point input) gives 0
+    explained = anp.dot(anp.transpose(K), anp.linalg.solve(S_in + jitter * anp.eye(D), K))
+    explained = 0.5 * (explained + anp.transpose(explained))
+    return explained + anp.diag(anp.maximum(v_out - anp.diag(explained), 0.0))
+
+
 class PBPModel(DynamicsModel):
     """Bayesian ReLU network trained by probabilistic backpropagation, one per output.
 
@@ -508,7 +529,7 @@ class PBPModel(DynamicsModel):
             Mo, vo, K = pm.propagate_diagonal(self._layers, mn, Sn)
             if self.cross_cov == "eq268":
                 K = pm.cross_cov_eq268(K, vo, Sn)
-            So = anp.diag(vo)
+            So = _consistent_output_cov(vo, K, Sn)
         M_out = Mo * ys + ym
         S_out = So * np.outer(ys, ys)
         C = K * xs[:, None] * ys[None, :]
