@@ -21,12 +21,10 @@ import time
 from dataclasses import dataclass, field
 
 import autograd
-import autograd.numpy as anp
 import numpy as np
 import scipy.optimize
 from threadpoolctl import threadpool_limits
 
-from pilco_agent._rollout_vjp import SOLVE_JITTER as _SOLVE_JITTER
 from pilco_agent._rollout_vjp import (
     expected_return_reference,
     expected_return_start,
@@ -115,17 +113,6 @@ class StateLayout:
     def from_dict(cls, d: dict) -> "StateLayout":
         return cls(int(d["state_dim"]), int(d["action_dim"]), tuple(d["angle_dims"]),
                    tuple(d["policy_inputs"]), tuple(d["model_inputs"]))
-
-
-def _solve_psd(A, B):
-    """``A^-1 B`` for a (near-)singular PSD ``A``, with a tiny relative jitter."""
-    n = anp.shape(A)[0]
-    scale = anp.trace(A) / n + 1e-300
-    return anp.linalg.solve(A + _SOLVE_JITTER * scale * anp.eye(n), B)
-
-
-def _sym(S):
-    return 0.5 * (S + anp.transpose(S))
 
 
 def propagate(m, S, model, policy, layout: StateLayout, params=None, *, prepared=None,
