@@ -24,7 +24,9 @@ def main():
     env = gym.make("pilco/PendulumODE-v0")
     agent = PilcoAgent("rbf", env, dynamics="gp", seed=args.seed, verbose=1)
     start = time.perf_counter()
-    agent.learn(n_iterations=args.iterations)
+    # a checkpoint after every iteration: an interrupted run resumes with PilcoAgent.load
+    agent.learn(n_iterations=args.iterations,
+                checkpoint_dir=os.path.join(args.out, "checkpoints"))
     minutes = (time.perf_counter() - start) / 60
 
     first = next((r for r in agent.history if r["success"]), None)
