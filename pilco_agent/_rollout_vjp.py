@@ -141,6 +141,21 @@ def _solve_jittered(A, B):
     return np.linalg.solve(Aj, B), Aj
 
 
+def _floor_control_variance(S_u, C_pu, X1):
+    """Keep the joint ``[z, u]`` covariance PSD: its Schur complement is
+    ``S_u - C_pu^T Sp^-1 C_pu`` (``X1 = Sp^-1 C_pu``), which moment matching of the squashed,
+    non-Gaussian control can make slightly negative (2 of 100 short runs died on a model input
+    with eigenvalue ~ -1e-7). For one control dimension the variance is raised to the part
+    the regression explains; returns ``(S_u, floored)``. Several controls are left as they
+    are (the rollout's PSD check reports a failure)."""
+    if S_u.shape != (1, 1):
+        return S_u, False
+    explained = float(C_pu[:, 0] @ X1[:, 0])
+    if S_u[0, 0] >= explained:
+        return S_u, False
+    return np.array([[explained]]), True
+
+
 def _solve_jittered_backward(Aj, X, gX):
     """Cotangents ``(gA, gB)`` of ``X = solve(A + j tr(A)/n I, B)`` (the jitter's dependence on
     ``A`` included)."""
@@ -210,9 +225,10 @@ class _Engine:
             sq = None
         X1, Sp_j = _solve_jittered(Sp, C_pu)
         C_zu = np.dot(Sz_p, X1)                                          # Cov[z, u] [F, U]
+        S_u, floored = _floor_control_variance(0.5 * (S_u + S_u.T), C_pu, X1)
         mj = np.concatenate([mz, mu_u])
         Sj = np.concatenate([np.concatenate([Sz, C_zu], axis=1),
-                             np.concatenate([C_zu.T, 0.5 * (S_u + S_u.T)], axis=1)], axis=0)
+                             np.concatenate([C_zu.T, S_u], axis=1)], axis=0)
         mm = mj[mi]
         Sm = Sj[mi][:, mi]
         (M, S_D, C_mD), mod_vjp = _traced_call(self.model.predict_moments, [mm, Sm], keep)
@@ -224,12 +240,12 @@ class _Engine:
         S_next = 0.5 * (T + T.T)
         cache = None
         if keep:
-            cache = (pol_vjp, sq, X1, Sp_j, Sz_p, mod_vjp, X2, Sm_j, Sxm)
+            cache = (pol_vjp, sq, X1, Sp_j, Sz_p, mod_vjp, X2, Sm_j, Sxm, floored, C_pu)
         return (m_next, S_next, mu_u, S_u), cache
 
     def step_backward(self, cache, gm1, gS1, gmu_u=None, gS_u=None):
         """Cotangents of ``(m', S', mu_u, S_u)`` -> ``(gm, gS, gmz, gSz, g_leaves)``."""
-        pol_vjp, sq, X1, Sp_j, Sz_p, mod_vjp, X2, Sm_j, Sxm = cache
+        pol_vjp, sq, X1, Sp_j, Sz_p, mod_vjp, X2, Sm_j, Sxm, floored, C_pu = cache
         pi, mi, F, U = self.pi, self.mi, self.F, self.U
         gT = 0.5 * (gS1 + gS1.T)
         gm = gm1.copy()
@@ -251,7 +267,15 @@ class _Engine:
         gC_zu = gSj[:F, F:] + gSj[F:, :F].T
         gSu = _add(0.5 * (gSj[F:, F:] + gSj[F:, F:].T), gS_u)
         gSz_p = gC_zu @ X1.T
-        gSp, gC_pu = _solve_jittered_backward(Sp_j, X1, Sz_p.T @ gC_zu)
+        gX1 = Sz_p.T @ gC_zu
+        g_expl = 0.0
+        if floored:     # S_u was replaced by C_pu^T X1 (X1 = Sp^-1 C_pu): route its cotangent
+            g_expl = float(gSu[0, 0])
+            gSu = np.zeros_like(gSu)
+            gX1 = gX1 + g_expl * C_pu
+        gSp, gC_pu = _solve_jittered_backward(Sp_j, X1, gX1)
+        if floored:
+            gC_pu = gC_pu + g_expl * X1
         if sq is not None:
             grads = pol_vjp(list(_squash_backward(sq, gmu, gSu, gC_pu)))
         else:
@@ -492,7 +516,11 @@ def propagate_reference(m, S, model, policy, layout, params=None, *, prepared=No
         mz, Sz = features
     mp, Sp = mz[pi], Sz[pi][:, pi]
     mu_u, S_u, C_pu = _policy_moments_reference(policy, mp, Sp, prepared)
-    C_zu = anp.dot(Sz[:, pi], _solve_psd_reference(Sp, C_pu))
+    X1 = _solve_psd_reference(Sp, C_pu)
+    C_zu = anp.dot(Sz[:, pi], X1)
+    S_u = _sym(S_u)
+    if anp.shape(S_u) == (1, 1):          # the floor of _floor_control_variance
+        S_u = anp.maximum(S_u, anp.reshape(anp.dot(C_pu[:, 0], X1[:, 0]), (1, 1)))
     mj = anp.concatenate([mz, mu_u])
     Sj = anp.concatenate([anp.concatenate([Sz, C_zu], axis=1),
                           anp.concatenate([anp.transpose(C_zu), _sym(S_u)], axis=1)], axis=0)

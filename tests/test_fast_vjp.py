@@ -308,3 +308,40 @@ def test_jittered_solve_vjp_includes_the_jitter_scale():
     gB_ref = autograd.grad(lambda B: anp.sum(gX * _solve_psd_reference(A, B)))(B)
     np.testing.assert_allclose(gA, gA_ref, rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(gB, gB_ref, rtol=1e-13, atol=1e-15)
+
+
+class _OverconfidentLinear(LinearPolicy):
+    """A policy whose variance is far too small for its cross-covariance (the inconsistency
+    that moment matching of a squashed control can produce), so the control-variance floor of
+    the fused step is active."""
+
+    def _preliminary_moments(self, m, S, params):
+        mu, V, C = super()._preliminary_moments(m, S, params)
+        return mu, 0.05 * V, C
+
+
+def test_control_variance_floor_keeps_the_joint_psd_and_its_gradient_exact():
+    from pilco_agent._rollout_vjp import _floor_control_variance, expected_return_reference
+    rng = np.random.default_rng(11)
+    model = pendulum_gp(rng)
+    lay = StateLayout.default(2, 1, [1])
+    policy = _OverconfidentLinear(3, 1, 2.5)
+    policy.set_params([0.8, -0.5, 0.3, 0.1])
+    m, S = np.array([0.3, 0.5]), random_cov(rng, 2, 0.05)
+    # the floor is active here, and the predicted state stays PSD
+    m1, S1, mu_u, S_u = propagate(m, S, model, policy, lay)
+    assert np.linalg.eigvalsh(S1).min() > 0
+    C = np.array([[0.3], [0.1]])
+    Sp = np.array([[1.0, 0.2], [0.2, 0.5]])
+    X1 = np.linalg.solve(Sp, C)
+    floored, active = _floor_control_variance(np.array([[1e-3]]), C, X1)
+    assert active and floored[0, 0] == pytest.approx(float(C[:, 0] @ X1[:, 0]))
+    assert not _floor_control_variance(np.array([[10.0]]), C, X1)[1]
+    # fast (hand-chained VJP) and reference (plain autograd) agree on value and gradient
+    cost = SaturatingCost(**PEND_COST)
+    args = (model, policy, cost, m, S, 8, lay)
+    p = policy.get_params()
+    J, g = autograd.value_and_grad(expected_return)(p, *args)
+    Jr, gr = autograd.value_and_grad(expected_return_reference)(p, *args)
+    assert J == pytest.approx(Jr, rel=1e-10)
+    np.testing.assert_allclose(g, gr, rtol=1e-7, atol=1e-10)
