@@ -141,6 +141,18 @@ def _solve_jittered(A, B):
     return np.linalg.solve(Aj, B), Aj
 
 
+def _clip_roundoff(S):
+    """``S`` with round-off-level negative eigenvalues set to 0 (a nearly certain state's model
+    input has covariances ~1e-8 whose smallest eigenvalue comes out ~ -1e-9 and fails the
+    model's PSD check; a 10-iteration run died on it). Only eigenvalues above
+    ``-(1e-6 lambda_max + 1e-8)`` are clipped; a clearly indefinite ``S`` is returned as it is,
+    for the model's check to report. The backward pass treats the clip as the identity."""
+    lam, V = np.linalg.eigh(0.5 * (S + S.T))
+    if lam[0] >= 0 or lam[0] < -(1e-6 * max(lam[-1], 0.0) + 1e-8):
+        return S
+    return (V * np.maximum(lam, 0.0)) @ V.T
+
+
 def _floor_control_variance(S_u, C_pu, X1):
     """Keep the joint ``[z, u]`` covariance PSD: its Schur complement is
     ``S_u - C_pu^T Sp^-1 C_pu`` (``X1 = Sp^-1 C_pu``), which moment matching of the squashed,
@@ -230,7 +242,7 @@ class _Engine:
         Sj = np.concatenate([np.concatenate([Sz, C_zu], axis=1),
                              np.concatenate([C_zu.T, S_u], axis=1)], axis=0)
         mm = mj[mi]
-        Sm = Sj[mi][:, mi]
+        Sm = _clip_roundoff(Sj[mi][:, mi])
         (M, S_D, C_mD), mod_vjp = _traced_call(self.model.predict_moments, [mm, Sm], keep)
         X2, Sm_j = _solve_jittered(Sm, C_mD)
         Sxm = Sj[:D][:, mi]
