@@ -147,6 +147,8 @@ def _clip_roundoff(S):
     model's PSD check; a 10-iteration run died on it). Only eigenvalues above
     ``-(1e-6 lambda_max + 1e-8)`` are clipped; a clearly indefinite ``S`` is returned as it is,
     for the model's check to report. The backward pass treats the clip as the identity."""
+    if not np.all(np.isfinite(S)):   # broken upstream: leave it to the model and the checks
+        return S
     lam, V = np.linalg.eigh(0.5 * (S + S.T))
     if lam[0] >= 0 or lam[0] < -(1e-6 * max(lam[-1], 0.0) + 1e-8):
         return S
