@@ -140,6 +140,9 @@ def write_archive(agent, path) -> None:
                 zf.writestr(ARRAYS_MEMBER, blob.getvalue())
             fh.flush()
             os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)   # mkstemp makes 0600; an archive is an ordinary file
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
