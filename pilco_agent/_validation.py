@@ -51,17 +51,26 @@ def as_count(value, name: str, minimum: int = 0) -> int:
     return int(value)
 
 
-#: absolute round-off allowed below 0 in a covariance's smallest eigenvalue: a nearly certain
-#: state (a balanced pendulum) has covariances of order 1e-8 whose round-off is ~1e-12, more
-#: than any relative tolerance allows (a 10-iteration demo run died on -1.3e-12)
-PSD_ABS_TOLERANCE = 1e-10
+#: round-off allowed below 0 in a covariance's smallest eigenvalue: this fraction of its
+#: largest entry ...
+PSD_REL_TOLERANCE = 1e-6
+#: ... plus this much in absolute terms (squared state units): a nearly certain state (a
+#: balanced pendulum) has covariances of order 1e-8 whose round-off reaches ~1e-9, and a GP's
+#: variance ``sf^2 - tr(iK Q)`` cancels catastrophically there (seen: -7e-11, -9e-10)
+PSD_ABS_TOLERANCE = 1e-9
 
 
-def check_mean_cov(m, S, dim: int | None = None, name: str = "input", psd_tol: float = 1e-6):
+def psd_within_roundoff(lam_min: float, scale: float, margin: float = 1.0) -> bool:
+    """Whether a smallest eigenvalue ``lam_min`` is non-negative up to round-off for a matrix
+    whose largest entry (or eigenvalue) is ``scale``; ``margin`` widens the allowance."""
+    return lam_min >= -margin * (PSD_REL_TOLERANCE * max(scale, 0.0) + PSD_ABS_TOLERANCE)
+
+
+def check_mean_cov(m, S, dim: int | None = None, name: str = "input"):
     """Validate a Gaussian ``N(m, S)``: ``m [D]``, ``S [D, D]`` symmetric PSD, finite.
 
-    PSD up to round-off: the smallest eigenvalue may be negative by ``psd_tol`` times the
-    largest entry plus :data:`PSD_ABS_TOLERANCE` (moment matching of nearly deterministic quantities, e.g. ``sin`` and ``cos``
+    PSD up to round-off (:func:`psd_within_roundoff`: the smallest eigenvalue may be negative
+    by :data:`PSD_REL_TOLERANCE` of the largest entry plus :data:`PSD_ABS_TOLERANCE`; moment matching of nearly deterministic quantities, e.g. ``sin`` and ``cos``
     of a well-known angle, produces such round-off).
 
     Returns float64 copies. Autograd boxes are passed through unchanged (only checked by shape),
@@ -82,7 +91,7 @@ def check_mean_cov(m, S, dim: int | None = None, name: str = "input", psd_tol: f
         raise ValueError(f"{name} covariance is not symmetric")
     if D:
         lam_min = float(np.linalg.eigvalsh(0.5 * (S + S.T)).min())
-        if lam_min < -psd_tol * scale - PSD_ABS_TOLERANCE:
+        if not psd_within_roundoff(lam_min, scale):
             raise ValueError(f"{name} covariance is not positive semi-definite "
                              f"(smallest eigenvalue {lam_min:.3g})")
     return m, S

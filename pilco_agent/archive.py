@@ -67,7 +67,7 @@ def _jsonable(obj):
     raise TypeError(f"cannot store {type(obj).__name__} in an archive")
 
 
-def _spec_name(spec, aliases: dict, what: str):
+def _spec_name(spec, aliases: dict):
     """A JSON-able name for a part given by alias, class or instance (built-ins only)."""
     if isinstance(spec, str):
         return spec
@@ -94,7 +94,7 @@ def write_archive(agent, path) -> None:
     if agent.model is not None:
         for k, v in agent.model.get_arrays().items():
             arrays[f"model/{k}"] = np.asarray(v)
-        model_meta = {"class": _spec_name(agent.model, DYNAMICS_ALIASES, "dynamics"),
+        model_meta = {"class": _spec_name(agent.model, DYNAMICS_ALIASES),
                       "config": agent.model.get_config()}
     for k in list(arrays):
         arrays[k] = np.ascontiguousarray(arrays[k])
@@ -107,11 +107,11 @@ def write_archive(agent, path) -> None:
         "numpy": np.__version__,
         "settings": settings, "seed": agent.seed if isinstance(agent.seed, (int, type(None)))
         else None, "verbose": agent.verbose,
-        "policy": {"class": _spec_name(agent.policy, POLICY_ALIASES, "policy"),
+        "policy": {"class": _spec_name(agent.policy, POLICY_ALIASES),
                    "config": agent.policy.get_config()},
-        "cost": {"class": _spec_name(agent.cost, COST_ALIASES, "cost"),
+        "cost": {"class": _spec_name(agent.cost, COST_ALIASES),
                  "config": agent.cost.get_config()},
-        "dynamics": {"spec": _spec_name(agent.dynamics_spec, DYNAMICS_ALIASES, "dynamics"),
+        "dynamics": {"spec": _spec_name(agent.dynamics_spec, DYNAMICS_ALIASES),
                      "kwargs": agent.dynamics_kwargs, "model": model_meta},
         "layout": agent.layout.to_dict(),
         "horizon": agent.horizon, "max_horizon": agent.max_horizon, "dt": agent.dt,

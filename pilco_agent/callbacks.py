@@ -78,6 +78,7 @@ SUMMARY_KEYS = [
     ("success", "ok", "{}"), ("seconds_fit", "fit s", "{:.1f}"),
     ("seconds_policy", "opt s", "{:.1f}"), ("opt_iterations", "opt it", "{:d}"),
 ]
+_SUMMARY_NAMES = frozenset(key for key, _, _ in SUMMARY_KEYS)
 
 
 class Logger:
@@ -110,7 +111,7 @@ class Logger:
                 cells.append(f"{str(v):>8}")
         print(" | ".join(cells), file=self.stream, flush=True)
         if self.verbose >= 2:
-            extra = {k: v for k, v in rec.items() if k not in dict((k, 1) for k, _, _ in SUMMARY_KEYS)}
+            extra = {k: v for k, v in rec.items() if k not in _SUMMARY_NAMES}
             print("    " + ", ".join(f"{k}={v}" for k, v in extra.items()), file=self.stream)
 
     def _append_csv(self, rec):

@@ -31,22 +31,14 @@ from pilco_agent._rollout_vjp import (
     propagate_reference,
     propagate_step,
 )
-from pilco_agent._validation import check_mean_cov
+from pilco_agent._validation import check_mean_cov, psd_within_roundoff
 from pilco_agent.moments import angle_features, angle_features_point
 
 logger = logging.getLogger("pilco_agent")
 
-#: a predicted covariance's smallest eigenvalue may be this much below 0, relative to its largest
-PSD_TOLERANCE = 1e-6
-#: ... plus this much in absolute terms (squared state units): a GP's predictive variance
-#: ``sf^2 - tr(iK Q)`` cancels catastrophically when the state is nearly certain, leaving
-#: round-off of order ``eps * sf^2 * cond(K)`` (seen: -7e-11 at a balanced pendulum)
-PSD_ABS_TOLERANCE = 1e-9
-
-
 class CovarianceError(np.linalg.LinAlgError):
     """A rollout's predicted state distribution is not finite or its covariance is not
-    positive semi-definite (beyond :data:`PSD_TOLERANCE`)."""
+    positive semi-definite beyond round-off (:func:`~pilco_agent._validation.psd_within_roundoff`)."""
 
 
 def check_state(t: int, m, S, model, context: str = "") -> None:
@@ -58,7 +50,7 @@ def check_state(t: int, m, S, model, context: str = "") -> None:
         raise CovarianceError(f"{where} is not finite (mean {np.asarray(m).tolist()}); the "
                               f"model's moments broke down")
     lam = np.linalg.eigvalsh(0.5 * (S + np.transpose(S)))
-    if lam[0] < -PSD_TOLERANCE * max(lam[-1], 0.0) - PSD_ABS_TOLERANCE:
+    if not psd_within_roundoff(lam[0], lam[-1]):
         raise CovarianceError(f"{where} has a covariance that is not positive semi-definite "
                               f"(eigenvalues {lam[0]:.3g} ... {lam[-1]:.3g}); the model's "
                               f"predictive covariance is numerically broken (a larger noise "

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
-import autograd.numpy as anp
 import numpy as np
 
 from pilco_agent._validation import as_float_array
@@ -104,6 +103,3 @@ class Policy(ABC):
         policy.set_params(arrays["params"])
         return policy
 
-
-def _sym(S):
-    return 0.5 * (S + anp.transpose(S))
