@@ -5,8 +5,11 @@
 
 Each run: 1 random trial + ``--iterations`` learning iterations with the thesis defaults.
 Prints one line per finished run and, at the end, the success rate (a success within the
-iterations), the median and worst number of learning trials and seconds of interaction
-(random trial included) to the first successful trial, and the median wall-clock time per run.
+iterations), the median and worst number of learning trials to the first successful trial, the
+seconds of interaction (random trial included) *up to and including* that trial and *before* it
+(the data the successful policy was learned from: the convention of an SB3 evaluation, whose
+evaluation episodes are not counted), the mean of both (the thesis' table 4.2 reports a mean),
+and the median wall-clock time per run.
 Finished runs are appended to ``--out`` (JSON lines) at once; a rerun skips seeds already there.
 """
 import argparse
@@ -61,11 +64,14 @@ def _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_aft
         "success": first is not None,
         "first_success_iteration": None if first is None else first["iteration"],
         "interaction_s_to_success": None if first is None else first["timesteps"] * agent.dt,
+        "interaction_s_before_success": None if first is None else
+        (first["timesteps"] - first["trial_steps"]) * agent.dt,
         "final_success": bool(hist[-1]["success"]),
         "trial_returns": [r["trial_return"] for r in hist],
         "predicted_returns": [r["predicted_return"] for r in hist],
         "successes": [bool(r["success"]) for r in hist],
         "horizons": [r["next_horizon"] for r in hist],
+        "trial_steps": [r["trial_steps"] for r in hist],
         "wall_clock_s": wall,
         "seconds_fit": sum(r["seconds_fit"] for r in hist),
         "seconds_policy": sum(r["seconds_policy"] for r in hist),
@@ -121,6 +127,8 @@ def main():
     n_ok = sum(r["success"] for r in results)
     its = [r["first_success_iteration"] for r in results if r["success"]]
     secs = [r["interaction_s_to_success"] for r in results if r["success"]]
+    before = [r["interaction_s_before_success"] for r in results
+              if r["success"] and r.get("interaction_s_before_success") is not None]
     n_err = sum("error" in r for r in results)
     print(f"\n{a.dynamics} {dkw}: {n_err} run(s) failed with an error; success {n_ok}/{len(results)} within {a.iterations} "
           f"iterations; final-trial success {sum(r['final_success'] for r in results)}/"
@@ -128,7 +136,11 @@ def main():
     if its:
         print(f"learning trials to first success: median {np.median(its):.1f}, worst "
               f"{max(its)}; interaction to first success: median {np.median(secs):.1f} s, "
-              f"worst {max(secs):.1f} s")
+              f"worst {max(secs):.1f} s, mean {np.mean(secs):.2f} s")
+    if before:
+        print(f"interaction before the first successful trial (what its policy was learned "
+              f"from): median {np.median(before):.1f} s, worst {max(before):.1f} s, mean "
+              f"{np.mean(before):.2f} s")
     print(f"wall clock per run: median "
           f"{np.nanmedian([r['wall_clock_s'] for r in results]) / 60:.1f}"
           f" min (jobs={a.jobs} on this machine)")

@@ -89,8 +89,13 @@ class PilcoAgent:
         n_random_trials: trials with random actions before learning (1).
         n_iterations: ``P`` of the fixed-length evaluation (10).
         evaluation: ``"fixed"`` (Algorithm 3) or ``"dynamic"`` (Algorithm 4, ``eps_eval``).
-        horizon_extension: growth factor when the target is reached early (0.5; 0 disables),
-            ``max_horizon`` its cap (default 1.5 x horizon).
+        horizon_extension: growth factor of the planning horizon when the target is reached
+            early (0.5; 0 disables), ``max_horizon`` its cap (default 1.5 x horizon).
+        trial_steps: length of every trial on the real system. Default (``None``): the
+            initial horizon, i.e. the env's episode (4 s on the pendulum: 1 random + 10 trials
+            = 440 transitions, the thesis' data count); the horizon extension then lengthens
+            only the planning horizon. ``"horizon"``: trials grow with the planning horizon;
+            an int: that many steps.
         opt_max_iter, opt_restarts: L-BFGS iterations per policy search (100) and the number
             of extra searches from fresh random policies (1), made in every iteration until
             the first successful trial (always, for envs without a success measure); the best
@@ -106,7 +111,8 @@ class PilcoAgent:
                  initial_mean=None, initial_cov=None, extra_initial_states=None,
                  n_random_trials: int = 1, n_iterations: int = 10, evaluation: str = "fixed",
                  eps_eval: float = 0.1, horizon_extension: float = 0.5, max_horizon=None,
-                 opt_max_iter: int = 100, opt_restarts: int = 1, exploration: float = 0.0,
+                 trial_steps=None, opt_max_iter: int = 100, opt_restarts: int = 1,
+                 exploration: float = 0.0,
                  discount: float = 1.0, seed=None, verbose: int = 0):
         if evaluation not in ("fixed", "dynamic"):
             raise ValueError(f"evaluation must be 'fixed' or 'dynamic', got {evaluation!r}")
@@ -114,6 +120,11 @@ class PilcoAgent:
             raise ValueError(f"n_random_trials must be >= 1, got {n_random_trials}")
         if int(n_iterations) < 1:
             raise ValueError(f"n_iterations must be >= 1, got {n_iterations}")
+        if not (trial_steps is None or trial_steps == "horizon" or (
+                isinstance(trial_steps, (int, np.integer)) and not isinstance(trial_steps, bool)
+                and trial_steps >= 1)):
+            raise ValueError(f"trial_steps must be None, 'horizon' or a positive int, got "
+                             f"{trial_steps!r}")
         self.policy_spec, self.policy_kwargs = policy, dict(policy_kwargs or {})
         self.dynamics_spec, self.dynamics_kwargs = dynamics, dict(dynamics_kwargs or {})
         self.cost_spec, self.cost_kwargs = cost, dict(cost_kwargs or {})
@@ -125,6 +136,7 @@ class PilcoAgent:
             extra_initial_states=extra_initial_states, n_random_trials=int(n_random_trials),
             n_iterations=int(n_iterations), evaluation=evaluation, eps_eval=float(eps_eval),
             horizon_extension=float(horizon_extension), max_horizon=max_horizon,
+            trial_steps=trial_steps if trial_steps in (None, "horizon") else int(trial_steps),
             opt_max_iter=int(opt_max_iter), opt_restarts=int(opt_restarts),
             exploration=float(exploration), discount=float(discount))
         self.seed = seed
@@ -216,7 +228,7 @@ class PilcoAgent:
         policy = self._make_policy(layout, U, high)
         # everything checked: commit
         self.env, self.layout, self.cost, self.policy = env, layout, cost, policy
-        self.horizon, self.dt = int(horizon), dt
+        self.horizon, self.initial_horizon, self.dt = int(horizon), int(horizon), dt
         self.u_max = high
         self.goal_radius = float(spec.get("goal_radius", GOAL_RADIUS))
         self.state_names = spec.get("state_names", [f"x{i}" for i in range(D)])
@@ -296,9 +308,20 @@ class PilcoAgent:
                              f"trial is discarded and the agent's data are unchanged")
         return obs
 
+    @property
+    def trial_length(self) -> int:
+        """Steps of the next trial (see ``trial_steps``)."""
+        setting = self.settings.get("trial_steps")
+        if setting == "horizon":
+            return int(self.horizon)
+        if setting is None:
+            return int(self.initial_horizon)
+        return int(setting)
+
     def _run_trial(self, n_steps: int, random: bool = False) -> dict:
-        """One episode of ``n_steps`` steps (time-limit truncation ignored so the trial can
-        grow with the horizon; termination ends it). Returns the trial without storing it."""
+        """One episode of ``n_steps`` steps (time-limit truncation ignored so that a trial can
+        be longer than the env's episode; termination ends it). Returns the trial without
+        storing it."""
         x = self._reset_env()
         xs, us, xn, costs, dists = [], [], [], [], []
         for _ in range(int(n_steps)):
@@ -388,7 +411,7 @@ class PilcoAgent:
             return not self.done
 
         while self.n_trials < self.settings["n_random_trials"]:
-            self._store_trial(self._run_trial(self.horizon, random=True))
+            self._store_trial(self._run_trial(self.trial_length, random=True))
             if self.m0 is None and self.verbose:
                 logger.info("no declared start distribution; using the observed start")
 
@@ -466,7 +489,7 @@ class PilcoAgent:
             extended, self.horizon = new_h > self.horizon, new_h
         self.J_prev, self.done = J, done
         # the trial with the new policy
-        trial = self._run_trial(self.horizon)
+        trial = self._run_trial(self.trial_length)
         t3 = time.perf_counter()
         self._store_trial(trial)
         self.model, self.last_trajectory = model, traj
@@ -476,6 +499,7 @@ class PilcoAgent:
             "iteration": self.iteration, "n_data": int(len(self.states)),
             "timesteps": int(self.num_timesteps), "horizon": int(planned_horizon),
             "next_horizon": int(self.horizon), "horizon_extended": bool(extended),
+            "trial_steps": int(len(trial["states"])),
             "predicted_return": J, "trial_return": float(np.sum(trial["costs"])),
             "success": bool(is_success(dist, self.dt, self.goal_radius)) if have_dist else None,
             "completion_time": (completion_time(dist, self.dt, self.goal_radius)

@@ -114,7 +114,8 @@ def write_archive(agent, path) -> None:
         "dynamics": {"spec": _spec_name(agent.dynamics_spec, DYNAMICS_ALIASES),
                      "kwargs": agent.dynamics_kwargs, "model": model_meta},
         "layout": agent.layout.to_dict(),
-        "horizon": agent.horizon, "max_horizon": agent.max_horizon, "dt": agent.dt,
+        "horizon": agent.horizon, "initial_horizon": agent.initial_horizon,
+        "max_horizon": agent.max_horizon, "dt": agent.dt,
         "u_max": agent.u_max, "goal_radius": agent.goal_radius,
         "state_names": agent.state_names, "m0": agent.m0, "S0": agent.S0,
         "observed_m0": getattr(agent, "_observed_m0", None),
@@ -417,6 +418,7 @@ def _settings_schema(ck: _Checker, s: dict, where: str) -> None:
     checks = {
         "horizon": lambda v, w: ck.int(v, w, 1, none=True),
         "max_horizon": lambda v, w: ck.int(v, w, 0, none=True),
+        "trial_steps": lambda v, w: v == "horizon" or ck.int(v, w, 1, none=True),
         "n_random_trials": lambda v, w: ck.int(v, w, 1),
         "n_iterations": lambda v, w: ck.int(v, w, 1),
         "opt_max_iter": lambda v, w: ck.int(v, w, 0),
@@ -492,6 +494,8 @@ def validate_meta(meta: dict, arrays: dict, path="archive") -> None:
     # scalars and vectors
     ck.int(meta["horizon"], "horizon", 1)
     ck.int(meta["max_horizon"], "max_horizon", 1)
+    if "initial_horizon" in meta:
+        ck.int(meta["initial_horizon"], "initial_horizon", 1)
     ck.num(meta["dt"], "dt", positive=True)
     ck.vector(meta["u_max"], "u_max", U, positive=True)
     ck.num(meta["goal_radius"], "goal_radius", 0.0)
@@ -599,6 +603,8 @@ def read_archive(cls, path, custom_objects=None):
         agent.layout = layout
         agent.horizon = int(meta["horizon"])
         agent.max_horizon = int(meta["max_horizon"])
+        # archives written before trial_steps existed grew their trials with the horizon
+        agent.initial_horizon = int(meta.get("initial_horizon", meta["horizon"]))
         agent.dt = float(meta["dt"])
         agent.u_max = np.asarray(meta["u_max"], dtype=float).reshape(U)
         agent.goal_radius = float(meta["goal_radius"])

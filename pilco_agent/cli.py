@@ -159,7 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", default="pilco/PendulumODE-v0", help="Gymnasium env id")
     p.add_argument("--budget", type=_positive, default=440,
                    help="environment steps per PILCO run (default 440 = 44 s: 1 random trial "
-                        "+ 10 iterations of 4 s, fewer if the horizon grows)")
+                        "+ 10 trials of 4 s; trials keep the episode length when the planning "
+                        "horizon grows)")
     p.add_argument("--sb3-budget", type=_positive, default=20_000,
                    help="environment steps per SB3 run (default 20000)")
     p.add_argument("--iterations", type=_positive, default=None,

@@ -26,16 +26,16 @@ def trained():
 def test_learning_run_behaviour(trained):
     a = trained
     assert a.iteration == 2 and a.n_trials == 3
-    # one random trial of the horizon, then one trial per iteration of its (maybe grown) horizon
-    assert len(a.states) == a.num_timesteps == 15 + sum(r["next_horizon"] for r in a.history)
+    # every trial lasts the initial horizon (15), also when the planning horizon grew
+    assert [r["trial_steps"] for r in a.history] == [15, 15]
+    assert len(a.states) == a.num_timesteps == 15 * 3
     assert a.states.shape == (a.num_timesteps, 2) and a.actions.shape == (a.num_timesteps, 1)
     np.testing.assert_allclose(a.next_states[:-1][np.diff(a.trial_ids) == 0],
                                a.states[1:][np.diff(a.trial_ids) == 0])
     assert np.all(np.abs(a.actions) <= 2.5)
     for r in a.history:  # the policy search lowered the predicted cost every iteration
         assert r["opt_value"] < r["opt_initial_value"]
-        assert r["n_data"] == 15 + sum(h["next_horizon"] for h in a.history
-                                       if h["iteration"] <= r["iteration"])
+        assert r["n_data"] == 15 * (1 + r["iteration"])
         assert set(r) >= {"predicted_return", "trial_return", "seconds_fit", "seconds_policy",
                           "seconds_trial", "opt_iterations", "success", "model_seconds"}
     traj = a.last_trajectory
@@ -193,3 +193,25 @@ def test_generic_box_env_with_user_cost():
                    dynamics_kwargs={"n_restarts": 0, "max_iter": 30})
     a.learn(n_iterations=1)
     assert a.iteration == 1 and a.history[0]["success"] is None
+
+
+@pytest.mark.parametrize("trial_steps, expected", [(None, [12, 12]), ("horizon", [18, 27]),
+                                                   (7, [7, 7])])
+def test_trial_length_follows_trial_steps_when_the_horizon_grows(monkeypatch, trial_steps,
+                                                                 expected):
+    import pilco_agent.agent as agent_module
+    monkeypatch.setattr(agent_module, "target_reached_early", lambda cost_mean: True)
+    a = PilcoAgent("linear", make_env(), seed=2, horizon=12, opt_max_iter=2, max_horizon=40,
+                   trial_steps=trial_steps, dynamics_kwargs={"n_restarts": 0, "max_iter": 30})
+    a.learn(n_iterations=2)
+    assert [r["horizon"] for r in a.history] == [12, 18]        # planning horizon grew twice
+    assert [r["next_horizon"] for r in a.history] == [18, 27]
+    assert [r["trial_steps"] for r in a.history] == expected
+    random_steps = expected[0] if trial_steps != "horizon" else 12
+    assert a.num_timesteps == random_steps + sum(expected)
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, "episode", True])
+def test_bad_trial_steps_is_refused(bad):
+    with pytest.raises(ValueError, match="trial_steps"):
+        PilcoAgent("linear", trial_steps=bad)

@@ -175,6 +175,8 @@ def test_every_agent_kind_gives_well_formed_results(tiny_runs, kind):
     if kind.startswith("pilco"):
         assert r["timesteps"] == 20 and r["trials"] == 2     # 1 random + 1 policy trial
         assert len(evs) == 1 and evs[0]["iteration"] == 1 and evs[0]["trials"] == 2
+        # the evaluated policy was learned from the random trial only
+        assert evs[0]["timesteps"] == 10 and evs[0]["timesteps_with_trial"] == 20
         assert len(r["history"]) == 1
         snap = r["diagnostics"]["snapshots"]["1"]
         assert len(snap["error"]["mean"]) == 2 and len(snap["mean_u0"]) == 25

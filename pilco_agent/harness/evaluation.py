@@ -84,7 +84,11 @@ class EvalSchedule:
 
 def pilco_eval_callback(schedule: EvalSchedule, t_start: float, on_iteration=None):
     """A PilcoAgent callback evaluating after every trial (``on_iteration(agent, record)`` is
-    called first, e.g. for model snapshots)."""
+    called first, e.g. for model snapshots).
+
+    The evaluated policy was learned from the data *before* the iteration's trial (the trial is
+    that policy's own run), so its ``timesteps`` exclude the trial, as an SB3 evaluation at step
+    ``t`` scores a policy trained on ``t`` steps; ``timesteps_with_trial`` includes it."""
     from pilco_agent.callbacks import Callback
 
     class _EvalAfterTrial(Callback):
@@ -92,8 +96,10 @@ def pilco_eval_callback(schedule: EvalSchedule, t_start: float, on_iteration=Non
             if on_iteration is not None:
                 on_iteration(agent, record)
             train_s = time.perf_counter() - t_start - schedule.seconds_eval
-            schedule(agent, agent.num_timesteps, agent.n_trials, train_s,
-                     iteration=int(agent.iteration))
+            trained_on = agent.num_timesteps - int(record["trial_steps"])
+            schedule(agent, trained_on, agent.n_trials, train_s,
+                     iteration=int(agent.iteration),
+                     timesteps_with_trial=int(agent.num_timesteps))
             return True
 
     return _EvalAfterTrial()

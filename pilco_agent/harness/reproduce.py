@@ -306,7 +306,9 @@ def _report(t41, t42, ratio_md, files, exp, P, runs) -> str:
         "## Table 4.2: policy performance", "",
         ("The thesis' T̄ (8.19 s for the GP, longer than one 4 s episode) is most plausibly the "
         "interaction time until the task was first completed, so compare it with the "
-        "'interaction to first success' column; the within-episode completion time is given too."),
+        "'interaction to first success' column; the within-episode completion time is given too. "
+        "Interaction is counted as for an SB3 evaluation: the steps the evaluated policy was "
+        "learned from (for PILCO: every trial before the one that policy ran)."),
         "", t42, "", ("Interaction needed to reach the GP agent's final success rate "
         "(from the learning curves over seeds):"), "", ratio_md, "",
         "## Figures", "",
