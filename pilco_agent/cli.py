@@ -185,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
                               "--trials 2 --iterations 3 --sb3-budget 2000.")
     p.add_argument("--trials", type=_positive, default=3,
                    help="seeds per agent (default 3; the thesis: 100)")
+    p.add_argument("--sb3-trials", type=_positive, default=None,
+                   help="seeds per SB3 agent (default: --trials; SB3 runs take far longer)")
     p.add_argument("--out", default="runs/reproduce", help="output folder")
     p.add_argument("--models", default="gp,pbp,cp",
                    help="PILCO dynamics, comma-separated: gp, pbp (both propagations), "
@@ -355,7 +357,8 @@ def _cmd_reproduce(args) -> int:
                     eval_every=args.eval_every, eval_episodes=args.eval_episodes,
                     pilco_kwargs=args.pilco_kwargs, dynamics_kwargs=dict(args.dynamics_kwargs),
                     sb3_kwargs=dict(args.sb3_kwargs), backend=args.backend, n_jobs=args.n_jobs,
-                    scheduler=args.scheduler, grid={"n": args.grid}, eval_seed=args.eval_seed)
+                    scheduler=args.scheduler, grid={"n": args.grid}, eval_seed=args.eval_seed,
+                    sb3_trials=args.sb3_trials)
     print(f"wrote {len(out['files'])} files to {args.out}/ (report: "
           f"{os.path.join(args.out, 'report.md')})")
     return 0

@@ -291,3 +291,17 @@ def test_a_failing_run_is_recorded_and_the_sweep_goes_on(tmp_path):
     assert agg["broken"]["n_errors"] == 1 and agg["broken"]["success_rate"] == 0.0
     assert agg["ppo"]["n_errors"] == 0
     assert len(ResultStore(tmp_path / "r.jsonl").keys()) == 2   # done: not retried on rerun
+
+
+def test_an_agent_can_have_its_own_seeds():
+    exp = Experiment([tiny_spec("pilco-gp"), tiny_spec("ppo", seeds=[0, 2])], seeds=range(3))
+    got = sorted((t["agent"], t["seed"]) for t in exp.tasks())
+    assert got == [("pilco-gp", 0), ("pilco-gp", 1), ("pilco-gp", 2), ("ppo", 0), ("ppo", 2)]
+    with pytest.raises(ValueError, match="seeds"):
+        AgentSpec("ppo", seeds=[])
+    from pilco_agent.harness.reproduce import build_experiment
+    exp = build_experiment(trials=4, models="gp", sb3="sac,ppo", sb3_trials=2)
+    counts = {}
+    for t in exp.tasks():
+        counts[t["agent"]] = counts.get(t["agent"], 0) + 1
+    assert counts == {"gp": 4, "sac": 2, "ppo": 2}

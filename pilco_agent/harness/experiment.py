@@ -52,7 +52,8 @@ class AgentSpec:
     ``kind``: one of :data:`~pilco_agent.harness.agents.AGENT_KINDS`; ``kwargs``: overrides of
     its settings; ``budget``: environment steps (default: the experiment's); ``n_iterations``:
     PILCO only, learning iterations instead of a step budget; ``eval_every``: SB3 only, steps
-    between evaluations (default: the experiment's); ``name``: label in tables (default: kind).
+    between evaluations (default: the experiment's); ``name``: label in tables (default: kind);
+    ``seeds``: this agent's seeds (default: the experiment's), e.g. fewer for a costly agent.
     """
 
     kind: str
@@ -61,9 +62,15 @@ class AgentSpec:
     n_iterations: int | None = None
     eval_every: int | None = None
     name: str | None = None
+    seeds: tuple | None = None
 
     def __post_init__(self):
         check_kind(self.kind)
+        if self.seeds is not None:
+            seeds = tuple(int(x) for x in self.seeds)
+            if not seeds:
+                raise ValueError(f"agent {self.label!r}: seeds must not be empty")
+            object.__setattr__(self, "seeds", seeds)
         if self.n_iterations is not None and not is_pilco(self.kind):
             raise ValueError(f"n_iterations is for PILCO agents only, not {self.kind!r}")
         for attr in ("budget", "n_iterations", "eval_every"):
@@ -112,7 +119,7 @@ class Experiment:
         """One JSON-able task per (agent, seed), with its key."""
         out = []
         for spec in self.agents:
-            for seed in self.seeds:
+            for seed in (spec.seeds if spec.seeds is not None else self.seeds):
                 task = {
                     "agent": spec.label, "kind": spec.kind, "kwargs": copy.deepcopy(spec.kwargs),
                     "budget": int(spec.budget or self.budget),

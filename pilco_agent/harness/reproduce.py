@@ -78,7 +78,7 @@ def snapshot_iterations(P: int) -> list[int]:
 def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
                      sb3_budget=20_000, eval_every=1000, eval_episodes=10, pilco_kwargs=None,
                      dynamics_kwargs=None, sb3_kwargs=None, first_seed=0, grid=None,
-                     eval_seed=10_000):
+                     eval_seed=10_000, sb3_trials=None):
     """The :class:`Experiment` of :func:`reproduce` (see there for the arguments)."""
     dynamics_kwargs = dict(dynamics_kwargs or {})
     sb3_kwargs = dict(sb3_kwargs or {})
@@ -92,9 +92,10 @@ def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations
         if dk:
             kw["dynamics_kwargs"] = dk
         agents.append(AgentSpec(f"pilco-{label}", kw, n_iterations=int(iterations), name=label))
+    sb3_seeds = None if sb3_trials is None else range(first_seed, first_seed + int(sb3_trials))
     for name in parse_sb3(sb3):
         agents.append(AgentSpec(name, dict(sb3_kwargs.get(name, {})), budget=int(sb3_budget),
-                                eval_every=int(eval_every)))
+                                eval_every=int(eval_every), seeds=sb3_seeds))
     if not agents:
         raise ValueError("nothing to run: give at least one model or SB3 agent")
     return Experiment(agents, seeds=range(first_seed, first_seed + int(trials)),
@@ -106,20 +107,22 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
               sb3_budget=20_000, eval_every=1000, eval_episodes=10, pilco_kwargs=None,
               dynamics_kwargs=None, sb3_kwargs=None, backend="joblib", n_jobs=2,
               scheduler=None, client=None, progress=True, grid=None,
-              eval_seed=10_000) -> dict:
+              eval_seed=10_000, sb3_trials=None) -> dict:
     """Run (or resume) the assessment and write every table, figure and the report.
 
     ``trials`` seeds per agent (0, 1, ...); ``models``: PILCO dynamics (``gp``, ``pbp`` = both
     propagations, ``pbp-full``, ``pbp-diagonal``, ``cp``); ``sb3``: ``sac``, ``td3``, ``ppo``;
     ``iterations``: PILCO's ``P``; ``sb3_budget``: SB3 env steps, evaluated every
     ``eval_every``; ``pilco_kwargs``: PilcoAgent overrides for every model;
-    ``dynamics_kwargs``: ``{model: kwargs}``; ``sb3_kwargs``: ``{name: kwargs}``. Returns
+    ``dynamics_kwargs``: ``{model: kwargs}``; ``sb3_kwargs``: ``{name: kwargs}``;
+    ``sb3_trials``: seeds per SB3 agent (default ``trials``; SB3 runs cost far more wall clock
+    than PILCO's on a small machine). Returns
     ``{"files": [...], "aggregate": ..., "runs": [...]}``.
     """
     os.makedirs(out_dir, exist_ok=True)
     exp = build_experiment(trials, models, sb3, iterations, sb3_budget, eval_every,
                            eval_episodes, pilco_kwargs, dynamics_kwargs, sb3_kwargs, grid=grid,
-                           eval_seed=eval_seed)
+                           eval_seed=eval_seed, sb3_trials=sb3_trials)
     runs = run_experiment(exp, os.path.join(out_dir, "results.jsonl"), backend=backend,
                           n_jobs=n_jobs, scheduler=scheduler, client=client, progress=progress)
     return write_outputs(out_dir, runs, exp, iterations, progress=progress)
@@ -287,7 +290,9 @@ def _report(t41, t42, ratio_md, files, exp, P, runs) -> str:
     lines = [
         "# Reproduction of the thesis' assessment (chapter 4)", "",
         (f"{len(runs)} runs: agents {', '.join(a.label for a in exp.agents)}; seeds "
-        f"{seeds[0]}..{seeds[-1]} ({len(seeds)} per agent); PILCO P = {P} iterations; "
+        f"{seeds[0]}..{seeds[-1]} ({len(seeds)} per agent"
+        + "".join(f"; {a.label}: {len(a.seeds)}" for a in exp.agents if a.seeds is not None)
+        + f"); PILCO P = {P} iterations; "
         f"{exp.eval_episodes} seeded evaluation episodes (seed {exp.eval_seed}) after every "
         f"PILCO trial and every {exp.eval_every} SB3 steps. Raw records: `results.jsonl`."), "",
         ("Definitions (`pilco_agent.metrics`, `pilco_agent.harness.metrics`): an episode is a "
