@@ -347,3 +347,113 @@ def test_seed_determinism_and_warm_start():
     c = PBPModel(hidden=(6,), epochs=3, seed=4).fit(X, Y).fit(X, Y)
     assert not c.fit_info["warm_started"]
     np.testing.assert_array_equal(c.predict(X)[0], a.predict(X)[0])
+
+
+# ----------------------------------------------------------------------------- compiled ADF
+def _twin_nets(sizes, E, seed):
+    rng = np.random.default_rng(seed)
+    a = _Net(sizes, E)
+    a.initialise(rng)
+    b = _Net(sizes, E)
+    for name in _Net.ARRAYS:
+        setattr(b, name, getattr(a, name).copy())
+    return a, b, rng
+
+
+@pytest.mark.parametrize("case, epochs, rtol", [("plain", 4, 1e-10), ("outliers", 3, 1e-10),
+                                                ("wild", 1, 1e-8)])
+def test_compiled_epoch_matches_numpy_reference(case, epochs, rtol):
+    """The numba epoch against _ADFTrainer.step, same initialisation and shuffles: weights,
+    variances, q(gamma) and the number of reverted updates.  'outliers': a tenth of the targets
+    off by 1e3 (huge residuals, updates reverted); 'wild': unnormalised targets of order 1e4,
+    where nearly every update is reverted and the kept ones come from the cancellation
+    v - v^2 (...) near the revert threshold, which amplifies round-off (hence one epoch and a
+    looser tolerance)."""
+    rng = np.random.default_rng(11)
+    X = rng.standard_normal((40, 3))
+    Y = np.stack([np.sin(X[:, 0]), X[:, 1] * X[:, 2]], 1)
+    if case == "outliers":
+        Y = Y + np.where(rng.random((40, 1)) < 0.1, 1e3, 0.0)
+    elif case == "wild":
+        Y = Y * 1e4
+    X1 = np.column_stack([X, np.ones(40)])
+    ref, fast, rng = _twin_nets((3, 10, 8, 1), 2, 0)
+    t_ref, t_fast = _ADFTrainer(ref), _ADFTrainer(fast)
+    with np.errstate(all="ignore"):
+        for _ in range(epochs):
+            order = rng.permutation(40)
+            t_ref.epoch(X1, Y, order, compiled=False)
+            t_fast.epoch(X1, Y, order)
+    for name in ("M", "V", "a_gam", "b_gam"):
+        r, f = getattr(ref, name), getattr(fast, name)
+        assert np.all(np.isfinite(f)), name
+        np.testing.assert_allclose(f, r, rtol=rtol, atol=rtol * np.abs(r).max(), err_msg=name)
+    assert t_fast.reverted == t_ref.reverted
+    assert (t_fast.reverted > 0) == (case != "plain")
+    assert np.all(fast.V > 0)
+
+
+def test_kernel_normal_cdf_and_inverse_mills_ratio():
+    """ndtr_pair against scipy's ndtr and phi/Phi against 40-digit mpmath, from the far left
+    tail (phi and Phi underflow below -38.6; the naive erf form is 0/0 from -8.5) to the
+    right; finite everywhere."""
+    mp = pytest.importorskip("mpmath")
+    from pilco_agent.models import _pbp_kernel as kern
+    mp.mp.dps = 40
+    a = np.concatenate([-np.logspace(0, 8, 60), np.linspace(-45, 40, 341), [-5.0, 0.0]])
+    for x in a:
+        Phi, Phim = kern.ndtr_pair(x)
+        assert Phi == pytest.approx(ndtr(x), rel=1e-12, abs=1e-300)
+        assert Phim == pytest.approx(ndtr(-x), rel=1e-12, abs=1e-300)
+        g = kern.inv_mills(x, Phi)
+        want = float(mp.npdf(mp.mpf(x)) / mp.ncdf(mp.mpf(x)))
+        assert math.isfinite(g) and g == pytest.approx(want, rel=1e-13, abs=1e-300), x
+    # continuity where the continued fraction takes over
+    below, above = kern.inv_mills(-5.0 - 1e-12, 0.0), kern.inv_mills(-5.0, ndtr(-5.0))
+    assert below == pytest.approx(above, rel=1e-13)
+
+
+def test_fit_runs_the_kernel_and_matches_the_numpy_fit(monkeypatch):
+    """PBPModel.fit through the kernel and through the numpy reference (numba 'missing'):
+    the same posterior (the prior sweep in between included)."""
+    import pilco_agent.models.pbp as pbp_mod
+    X, Y = _dynamics_data(60, seed=12)
+    fast = PBPModel(hidden=(8, 6), epochs=3, seed=2).fit(X, Y)
+    assert fast.fit_info["adf_kernel"] == "numba"
+    monkeypatch.setattr(pbp_mod, "_pbp_kernel", None)
+    ref = PBPModel(hidden=(8, 6), epochs=3, seed=2).fit(X, Y)
+    assert ref.fit_info["adf_kernel"] == "numpy"
+    for (Mf, Vf), (Mr, Vr) in zip(fast.layer_moments(), ref.layer_moments()):
+        np.testing.assert_allclose(Mf, Mr, rtol=1e-9, atol=1e-9 * np.abs(Mr).max())
+        np.testing.assert_allclose(Vf, Vr, rtol=1e-9)
+    np.testing.assert_allclose(fast.noise_variance(), ref.noise_variance(), rtol=1e-9)
+    np.testing.assert_allclose(fast.fit_info["lambda_mean"], ref.fit_info["lambda_mean"],
+                               rtol=1e-9)
+    assert fast.fit_info["reverted_updates"] == ref.fit_info["reverted_updates"]
+
+
+def test_kernel_imports_without_a_writable_cache(tmp_path):
+    """A read-only install: no __pycache__ can be made next to the module and no user cache
+    directory exists; numba then cannot cache, and the module compiles without (warning)."""
+    import os
+    import subprocess
+    from pilco_agent.models import _pbp_kernel as kern
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "kern_copy.py").write_text(Path(kern.__file__).read_text())
+    (pkg / "__pycache__").write_text("")          # a file: the directory cannot be created
+    blocked = tmp_path / "not_a_dir"
+    blocked.write_text("")
+    env = dict(os.environ, HOME=str(blocked), XDG_CACHE_HOME=str(blocked))
+    env.pop("NUMBA_CACHE_DIR", None)
+    code = ("import sys, warnings; sys.path.insert(0, %r)\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always'); import kern_copy\n"
+            "print(kern_copy.ndtr_pair(0.5)[0], sum('cannot cache' in str(x.message) for x in w))"
+            % str(pkg))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    value, n_warn = out.stdout.split()
+    assert float(value) == pytest.approx(ndtr(0.5), rel=1e-14)
+    assert int(n_warn) >= 1

@@ -21,6 +21,10 @@ Hernández-Lobato & Adams (ICML 2015), as in the authors' reference code (see
   measured in ``tests/test_pbp.py``.
 * A fresh shuffle of the data every epoch; ``float64`` throughout; normal CDFs by
   ``scipy.special.ndtr``/``log_ndtr``.
+* Speed: :meth:`PBPModel.fit` runs each epoch's ADF pass in the compiled (numba) kernel
+  :func:`pilco_agent.models._pbp_kernel.adf_epoch`, which does what
+  :meth:`_ADFTrainer.step` (the readable numpy reference, kept and tested against it) does
+  per point, to round-off; the prior sweep stays in numpy.
 
 Multi-output: **one network per output dimension**, with its own weights, ``q(gamma)`` (noise
 level) and ``q(lambda)``, exactly the reference's single-output model applied ``E`` times.  The
@@ -51,6 +55,11 @@ import scipy.special as sps
 
 from pilco_agent._validation import as_float_array, check_mean_cov, check_training_data
 from pilco_agent.models import _pbp_moments as pm
+
+try:
+    from pilco_agent.models import _pbp_kernel
+except ImportError:          # numba missing: fall back on the numpy reference (slow)
+    _pbp_kernel = None
 from pilco_agent.models.base import DynamicsModel
 
 _A0 = 6.0          # Gamma(6, 6) hyper-priors (reference: a = 2 * n_samples, n_samples = 3)
@@ -161,9 +170,28 @@ class _ADFTrainer:
         self.ok = np.empty(net.M.shape, dtype=bool)
         self.ok2 = np.empty(net.M.shape, dtype=bool)
         self.reverted = 0
+        self._starts = np.asarray(net.starts, dtype=np.int64)
+        self._n_out = np.array([s[0] for s in net.shapes], dtype=np.int64)
+        self._n_in = np.array([s[1] for s in net.shapes], dtype=np.int64)
+
+    def epoch(self, X1, Y, order, compiled=True):
+        """ADF updates for the points ``order`` (in that order) of ``X1 [N, D+1]`` (normalised,
+        the constant 1 appended), ``Y [N, E]``: the compiled kernel, or with
+        ``compiled=False`` (or without numba) :meth:`step` point by point."""
+        if compiled and _pbp_kernel is not None:
+            net = self.net
+            self.reverted += int(_pbp_kernel.adf_epoch(
+                net.M, net.V, self._starts, self._n_out, self._n_in,
+                np.ascontiguousarray(X1, dtype=float), np.ascontiguousarray(Y, dtype=float),
+                np.asarray(order, dtype=np.int64), net.a_gam, net.b_gam))
+        else:
+            for i in order:
+                self.step(X1[i], Y[i])
 
     def step(self, x1, y):
-        """One ADF update for the point ``x1 = [x, 1]`` (normalised), targets ``y [E]``."""
+        """One ADF update for the point ``x1 = [x, 1]`` (normalised), targets ``y [E]``.
+
+        The numpy reference of :func:`pilco_agent.models._pbp_kernel.adf_epoch`."""
         net = self.net
         L = len(self.Ml)
         Ml, Vl, n, sn, mz, vz = self.Ml, self.Vl, self.n, self.sn, self.mz, self.vz
@@ -445,8 +473,7 @@ class PBPModel(DynamicsModel):
         trainer = _ADFTrainer(self._net)
         t0 = time.perf_counter()
         for _ in range(self.epochs):
-            for i in rng.permutation(N):
-                trainer.step(Xn[i], Yn[i])
+            trainer.epoch(Xn, Yn, rng.permutation(N))
             trainer.refine_prior(self.prior_block)
         seconds = time.perf_counter() - t0
         self._build_layers()
@@ -456,6 +483,7 @@ class PBPModel(DynamicsModel):
             "n_points": int(N),
             "warm_started": bool(warm),
             "reverted_updates": int(trainer.reverted),
+            "adf_kernel": "numba" if _pbp_kernel is not None else "numpy",
             "seconds": float(seconds),
             "noise_variance": [float(v) for v in self.noise_variance()],
             "lambda_mean": [float(v) for v in net.a_lam / net.b_lam],
