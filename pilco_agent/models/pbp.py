@@ -55,6 +55,7 @@ import scipy.special as sps
 
 from pilco_agent._validation import as_float_array, check_mean_cov, check_training_data
 from pilco_agent.models import _pbp_moments as pm
+from pilco_agent.models import _pbp_vjp
 
 try:
     from pilco_agent.models import _pbp_kernel
@@ -431,6 +432,7 @@ class PBPModel(DynamicsModel):
         self._net = None
         self._stats = None       # (x_mean, x_std, y_mean, y_std)
         self._layers = None      # stacked layers for moment propagation
+        self._plan = None        # their per-fit constants for the fast path (_pbp_vjp.Plan)
 
     # ------------------------------------------------------------------ interface
     @property
@@ -544,7 +546,22 @@ class PBPModel(DynamicsModel):
 
         Latent ``f`` (no observation noise); ``C = Cov[x, f(x)]``.  Differentiable by autograd
         with respect to ``m`` and ``S``.  The propagation is ``self.propagation``.
+
+        Computed by :mod:`pilco_agent.models._pbp_vjp` (numpy forward over per-fit constants;
+        under autograd one primitive with a hand-written VJP); the same maths as the plain
+        ``autograd.numpy`` statements of :meth:`_predict_moments_reference`.
         """
+        self._require_fitted()
+        D = self.input_dim
+        m, S = check_mean_cov(m, S, dim=D)
+        plan = self._plan
+        if plan.settings != (self.propagation, self.cov_order, self.cross_cov):
+            plan.configure(self.propagation, self.cov_order, self.cross_cov)
+        return _pbp_vjp.moments(plan, m, S)
+
+    def _predict_moments_reference(self, m, S):
+        """:meth:`predict_moments` written plainly with ``autograd.numpy``
+        (:mod:`_pbp_moments`): the oracle of the fast path's values and gradients."""
         self._require_fitted()
         D = self.input_dim
         m, S = check_mean_cov(m, S, dim=D)
@@ -625,3 +642,5 @@ class PBPModel(DynamicsModel):
             layers.append({"B": B, "b": M[:, :, -1].reshape(E * o),
                            "Vw": Vw, "vb": V[:, :, -1].reshape(E * o), "n": float(i)})
         self._layers = layers
+        self._plan = _pbp_vjp.Plan(layers, E, self._stats, self.propagation, self.cov_order,
+                                   self.cross_cov)
