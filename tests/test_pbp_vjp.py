@@ -1,0 +1,208 @@
+"""The fast PBP moment propagation (:mod:`pilco_agent.models._pbp_vjp`) against its references.
+
+Oracles: the plain ``autograd.numpy`` statements (:meth:`PBPModel._predict_moments_reference`,
+i.e. :mod:`_pbp_moments`) for values and gradients, and central finite differences of the fast
+forward pass for the hand-written VJP; a rollout's value and policy gradient with the fast model
+against the same rollout through the reference.  Moments against Monte Carlo are tested in
+``tests/test_pbp.py`` (through the fast path, which ``predict_moments`` now is).
+"""
+from __future__ import annotations
+
+import autograd
+import numpy as np
+import pytest
+
+from pilco_agent.models import _pbp_vjp
+from pilco_agent.models.pbp import PBPModel
+
+CASES = [  # (propagation, cross_cov, cov_order)
+    ("full", "stein", 3), ("full", "stein", 1), ("full", "stein", 5),
+    ("diagonal", "stein", 3), ("diagonal", "eq268", 3),
+]
+
+
+def _data(n=150, E=2, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, 4))
+    cols = [np.sin(1.5 * X[:, 0]) + 0.5 * X[:, 1] * X[:, 3], np.cos(X[:, 2]) * X[:, 3],
+            X[:, 0] * X[:, 2]]
+    Y = np.stack(cols[:E], 1) * np.array([3.0, 0.5, 1.0])[:E] + np.array([1.0, -2.0, 0.0])[:E]
+    return X * np.array([2.0, 1.0, 0.3, 1.0]), Y
+
+
+@pytest.fixture(scope="module")
+def models():
+    """A small 2-output model, the pendulum-sized 2 x (4-50-50-50-50-1) one, 1 and 3 outputs."""
+    out = {}
+    for key, hidden, E in (("small", (8, 6), 2), ("pendulum", (50, 50, 50, 50), 2),
+                           ("single", (10, 7), 1), ("triple", (9, 5), 3)):
+        X, Y = _data(E=E)
+        out[key] = PBPModel(hidden=hidden, epochs=3, seed=0).fit(X, Y)
+    return out
+
+
+def _inputs(seed, scale=0.3):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((4, 4)) * scale
+    return rng.standard_normal(4) * 0.7, A @ A.T + 1e-3 * np.eye(4)
+
+
+def _configure(model, prop, cc, order):
+    model.propagation, model.cross_cov, model.cov_order = prop, cc, order
+    return model
+
+
+def _contract(fn, cot):
+    gM, gS, gC = cot
+
+    def f(m, S):
+        M, S_out, C = fn(m, S)
+        return (autograd.numpy.sum(M * gM) + autograd.numpy.sum(S_out * gS)
+                + autograd.numpy.sum(C * gC))
+    return f
+
+
+def _cotangents(seed, D, E):
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal(E), rng.standard_normal((E, E)), rng.standard_normal((D, E))
+
+
+@pytest.mark.parametrize("key", ["small", "pendulum", "single", "triple"])
+@pytest.mark.parametrize("prop,cc,order", CASES)
+def test_values_and_gradients_match_the_autograd_reference(models, key, prop, cc, order):
+    model = _configure(models[key], prop, cc, order)
+    E = model.output_dim
+    for seed in range(2):
+        m, S = _inputs(seed)
+        new = model.predict_moments(m, S)
+        ref = model._predict_moments_reference(m, S)
+        for a, b in zip(new, ref):
+            assert a.shape == b.shape
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.max(np.abs(b)))
+        cot = _cotangents(seed + 10, 4, E)
+        g_new = autograd.grad(_contract(model.predict_moments, cot), (0, 1))(m, S)
+        g_ref = autograd.grad(_contract(model._predict_moments_reference, cot), (0, 1))(m, S)
+        for a, b in zip(g_new, g_ref):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.max(np.abs(b)))
+
+
+@pytest.mark.parametrize("prop,cc,order", CASES)
+def test_vjp_matches_central_finite_differences(models, prop, cc, order):
+    """Every entry of ``m`` and of ``S`` (as a general matrix, the reference's convention),
+    through the unvalidated fast forward pass."""
+    model = _configure(models["pendulum"], prop, cc, order)
+    plan = model._plan
+    plan.configure(prop, order, cc)
+    m, S = _inputs(3)
+    cot = _cotangents(4, 4, 2)
+
+    def J(m, S):
+        M, S_out, C, _ = _pbp_vjp.forward(plan, m, S)
+        return sum(np.sum(o * g) for o, g in zip((M, S_out, C), cot))
+
+    M, S_out, C, cache = _pbp_vjp.forward(plan, m, S, keep=True)
+    gm, gS = _pbp_vjp.backward(plan, cache, *cot)
+    h = 1e-6
+    for i in range(4):
+        e = np.zeros(4)
+        e[i] = h
+        fd = (J(m + e, S) - J(m - e, S)) / (2 * h)
+        assert gm[i] == pytest.approx(fd, rel=1e-6, abs=1e-7)
+        for j in range(4):
+            E_ = np.zeros((4, 4))
+            E_[i, j] = h
+            fd = (J(m, S + E_) - J(m, S - E_)) / (2 * h)
+            assert gS[i, j] == pytest.approx(fd, rel=1e-6, abs=1e-7)
+
+
+def test_gradient_with_respect_to_one_argument_and_point_input(models):
+    """Only ``S`` traced (``m`` a constant), and a point input ``S = 0``: same as the
+    reference and finite."""
+    model = _configure(models["small"], "full", "stein", 3)
+    m, S = _inputs(5)
+    cot = _cotangents(6, 4, 2)
+    for S_ in (S, np.zeros((4, 4))):
+        g_new = autograd.grad(lambda S_: _contract(model.predict_moments, cot)(m, S_))(S_)
+        g_ref = autograd.grad(
+            lambda S_: _contract(model._predict_moments_reference, cot)(m, S_))(S_)
+        assert np.all(np.isfinite(g_new))
+        np.testing.assert_allclose(g_new, g_ref, rtol=1e-9, atol=1e-11 * np.max(np.abs(g_ref)))
+
+
+def test_far_tail_pre_activations_match_the_reference(models):
+    """Inputs far outside the data push ReLU pre-activations deep into both tails (variances
+    at the round-off floor)."""
+    for prop, cc, order in CASES:
+        model = _configure(models["small"], prop, cc, order)
+        m = np.array([40.0, -30.0, 25.0, -50.0])
+        S = 1e-6 * np.eye(4)
+        for a, b in zip(model.predict_moments(m, S), model._predict_moments_reference(m, S)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10 * max(np.max(np.abs(b)), 1))
+
+
+def test_block_diagonal_products_are_used_and_exact(models):
+    """Layers after the first are block-diagonal for E > 1 and are multiplied block by block;
+    a single output has no blocks.  The block products equal the dense ones."""
+    rng = np.random.default_rng(7)
+    for key, E in (("pendulum", 2), ("triple", 3), ("single", 1)):
+        plan = models[key]._plan
+        assert plan.layers[0].blocks is None
+        for L in plan.layers[1:]:
+            assert (L.blocks is None) == (E == 1)
+            H_out, H_in = L.Bs.shape
+            A = rng.standard_normal((H_in, H_in))
+            Bq = rng.standard_normal((H_out, H_out))
+            np.testing.assert_allclose(L.sandwich(A), L.Bs @ A @ L.Bs.T, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(L.sandwich_t(Bq), L.Bs.T @ Bq @ L.Bs, rtol=1e-12,
+                                       atol=1e-12)
+
+
+def test_settings_changed_after_fit_and_saved_models_follow(models):
+    model = models["small"]
+    m, S = _inputs(8)
+    for prop, cc, order in CASES:
+        _configure(model, prop, cc, order)
+        again = PBPModel.from_saved(model.get_config(), model.get_arrays())
+        ref = model._predict_moments_reference(m, S)
+        for out in (model.predict_moments(m, S), again.predict_moments(m, S)):
+            for a, b in zip(out, ref):
+                np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.max(np.abs(b)))
+
+
+class _Reference:
+    """A PBPModel seen through its reference autograd statements."""
+
+    def __init__(self, model):
+        self.model = model
+        self.input_dim, self.output_dim = model.input_dim, model.output_dim
+
+    def predict_moments(self, m, S):
+        return self.model._predict_moments_reference(m, S)
+
+
+def test_rollout_value_and_policy_gradient_match_the_reference():
+    """A 10-step pendulum return and its gradient in the policy parameters, fast model vs the
+    reference statements, for both propagations."""
+    gym = pytest.importorskip("gymnasium")
+    import pilco_agent  # noqa: F401  (registers the environments)
+    from pilco_agent import PilcoAgent
+    from pilco_agent.propagation import expected_return
+
+    agent = PilcoAgent("rbf", gym.make("pilco/PendulumODE-v0"), seed=0)
+    while agent.num_timesteps < 120:
+        agent._store_trial(agent._run_trial(40, random=True))
+    X, Y = agent.training_data()
+    agent.policy.initialize(np.random.default_rng(0), **agent._policy_init_kwargs())
+    m0, S0 = agent.start_distribution()
+    p = agent.policy.get_params()
+    model = PBPModel(hidden=(20, 20), epochs=5, seed=0).fit(X, Y)
+    for prop in ("full", "diagonal"):
+        model.propagation = prop
+        vals = []
+        for mod in (model, _Reference(model)):
+            vals.append(autograd.value_and_grad(
+                lambda x, mod=mod: expected_return(x, mod, agent.policy, agent.cost, m0, S0, 10,
+                                                   agent.layout))(p))
+        (J, g), (J_ref, g_ref) = vals
+        assert J == pytest.approx(J_ref, rel=1e-10)
+        np.testing.assert_allclose(g, g_ref, rtol=1e-7, atol=1e-9 * np.max(np.abs(g_ref)))
