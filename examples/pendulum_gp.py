@@ -33,9 +33,11 @@ def main():
     if first is None:
         print(f"not solved in {args.iterations} iterations ({minutes:.1f} min)")
     else:
-        print(f"solved: first successful trial after {first['iteration']} learning iterations, "
-              f"{first['timesteps'] * agent.dt:.1f} s of interaction in all "
-              f"(wall clock {minutes:.1f} min)")
+        learned_from = (first["timesteps"] - first["trial_steps"]) * agent.dt
+        print(f"solved: first successful trial at learning iteration {first['iteration']}, its "
+              f"policy learned from {learned_from:.1f} s of interaction "
+              f"({first['timesteps'] * agent.dt:.1f} s with that trial); wall clock "
+              f"{minutes:.1f} min for {agent.iteration} iterations")
     plot_agent_trial(agent, os.path.join(args.out, "pendulum_gp_trial.png"))
     plot_learning(agent.history, os.path.join(args.out, "pendulum_gp_learning.png"))
     agent.save(os.path.join(args.out, "pendulum_gp_agent.zip"))

@@ -500,7 +500,11 @@ class PilcoAgent:
             "timesteps": int(self.num_timesteps), "horizon": int(planned_horizon),
             "next_horizon": int(self.horizon), "horizon_extended": bool(extended),
             "trial_steps": int(len(trial["states"])),
-            "predicted_return": J, "trial_return": float(np.sum(trial["costs"])),
+            "predicted_return": J,
+            # the prediction over the steps the trial really ran (the planning horizon may be
+            # longer), comparable with trial_return
+            "predicted_trial_return": float(np.sum(traj.cost_mean[:len(trial["states"])])),
+            "trial_return": float(np.sum(trial["costs"])),
             "success": bool(is_success(dist, self.dt, self.goal_radius)) if have_dist else None,
             "completion_time": (completion_time(dist, self.dt, self.goal_radius)
                                 if have_dist else None),

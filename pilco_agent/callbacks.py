@@ -74,7 +74,7 @@ def make_callback(callback) -> Callback:
 
 SUMMARY_KEYS = [
     ("iteration", "it", "{:d}"), ("n_data", "data", "{:d}"), ("horizon", "T", "{:d}"),
-    ("predicted_return", "J pred", "{:.2f}"), ("trial_return", "J trial", "{:.2f}"),
+    ("predicted_trial_return", "J pred", "{:.2f}"), ("trial_return", "J trial", "{:.2f}"),
     ("success", "ok", "{}"), ("seconds_fit", "fit s", "{:.1f}"),
     ("seconds_policy", "opt s", "{:.1f}"), ("opt_iterations", "opt it", "{:d}"),
 ]

@@ -57,10 +57,12 @@ def plot_trial(trajectory, trial, dt: float, state_names=None, title=None, path=
 
 
 def plot_learning(history, path=None, title="PILCO learning"):
-    """Predicted and real return ``J`` per iteration, successes marked."""
+    """Predicted and real return ``J`` of each trial per iteration, successes marked (the
+    prediction summed over the trial's steps; older records: over the planning horizon)."""
     it = [r["iteration"] for r in history]
     fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.plot(it, [r["predicted_return"] for r in history], "o-", label="predicted J")
+    ax.plot(it, [r.get("predicted_trial_return", r["predicted_return"]) for r in history], "o-",
+            label="predicted J")
     ax.plot(it, [r["trial_return"] for r in history], "s-", label="real J")
     ok = [r["iteration"] for r in history if r.get("success")]
     if ok:
@@ -83,7 +85,8 @@ def plot_agent_trial(agent, path=None):
         raise ValueError("the agent has no learned trial to plot yet: call learn() first")
     rec = agent.history[-1] if agent.history else {}
     title = (f"iteration {rec.get('iteration', '?')}: predicted J = "
-             f"{rec.get('predicted_return', float('nan')):.2f}, real J = "
+             f"{rec.get('predicted_trial_return', rec.get('predicted_return', float('nan'))):.2f}"
+             f", real J = "
              f"{rec.get('trial_return', float('nan')):.2f}")
     return plot_trial(agent.last_trajectory, agent.last_trial, agent.dt, agent.state_names,
                       title, path)

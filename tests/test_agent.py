@@ -36,6 +36,11 @@ def test_learning_run_behaviour(trained):
     for r in a.history:  # the policy search lowered the predicted cost every iteration
         assert r["opt_value"] < r["opt_initial_value"]
         assert r["n_data"] == 15 * (1 + r["iteration"])
+        # the prediction summed over the trial's steps: all of J when the trial is as long
+        # as the planning horizon, a part of it (costs are >= 0) when the horizon is longer
+        if r["horizon"] == r["trial_steps"]:
+            assert r["predicted_trial_return"] == pytest.approx(r["predicted_return"])
+        assert r["predicted_trial_return"] <= r["predicted_return"] + 1e-12
         assert set(r) >= {"predicted_return", "trial_return", "seconds_fit", "seconds_policy",
                           "seconds_trial", "opt_iterations", "success", "model_seconds"}
     traj = a.last_trajectory
