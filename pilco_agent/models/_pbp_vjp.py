@@ -184,10 +184,10 @@ def _full_forward(plan, m, S, keep):
         for k in range(2, order + 1):
             sp = sp * s
             w.append(phi * he[k - 2] / sp * isf[k])
-        T = np.multiply.outer(w[order], w[order])
+        T = np.outer(w[order], w[order])
         for k in range(order - 1, 0, -1):
             T *= Sig_a
-            T += np.multiply.outer(w[k], w[k])
+            T += np.outer(w[k], w[k])
         T *= Sig_a                                        # sum_k U_k Sig^k / k!
         np.einsum("ii->i", T)[...] = vb
         K_out = K_a * Phi[None, :]
@@ -219,10 +219,10 @@ def _full_backward(plan, cache, gM, gS, gK):
         g_vb = np.diagonal(g_Sig) * _max0_grad(vb_raw)
         np.einsum("ii->i", G)[...] = 0.0
         # d cov / d Sig_a = sum_k U_k Sig^(k-1) / (k-1)!  with U_k/(k-1)! = k w_k w_k^T
-        Wm = np.multiply.outer(w[order], w[order] * float(order))
+        Wm = np.outer(w[order], w[order] * float(order))
         for k in range(order - 1, 0, -1):
             Wm *= Sig_a
-            Wm += np.multiply.outer(w[k], w[k] * float(k))
+            Wm += np.outer(w[k], w[k] * float(k))
         Wm *= G
         # cotangents of w_k: (Q + Q^T) w_k with Q = G o Sig^k (the 1/k! is in w_k w_k)
         Q = G * Sig_a

@@ -42,7 +42,11 @@ consistent with the Stein cross-covariance, ``S >= C^T S_in^-1 C``, without whic
 variances are impossible together with ``C`` and a rollout's covariance stops being PSD; see
 ``_consistent_output_cov``), ``"full"`` the covariance-aware
 propagation of :mod:`pilco_agent.models._pbp_moments`; ``"full"`` is the default because it is
-the one that agrees with Monte Carlo (see ``benchmarks/bench_pbp_moments.py``).
+the one that agrees with Monte Carlo (see ``benchmarks/bench_pbp_moments.py``).  Both run
+through :mod:`pilco_agent.models._pbp_vjp` (a numpy forward pass over per-fit constants and,
+under autograd, one primitive with a hand-written VJP: ~5x faster policy gradients, see
+``benchmarks/bench_pbp_rollout.py``); :meth:`PBPModel._predict_moments_reference` keeps the
+plain ``autograd.numpy`` statements as the tests' oracle.
 """
 from __future__ import annotations
 
