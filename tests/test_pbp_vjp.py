@@ -100,7 +100,7 @@ def test_vjp_matches_central_finite_differences(models, prop, cc, order):
         M, S_out, C, _ = _pbp_vjp.forward(plan, m, S)
         return sum(np.sum(o * g) for o, g in zip((M, S_out, C), cot))
 
-    M, S_out, C, cache = _pbp_vjp.forward(plan, m, S, keep=True)
+    cache = _pbp_vjp.forward(plan, m, S, keep=True)[3]
     gm, gS = _pbp_vjp.backward(plan, cache, *cot)
     h = 1e-6
     for i in range(4):

@@ -38,7 +38,7 @@ _TINY = 1e-300
 class _Layer:
     """Constants of one stacked layer (see :class:`Plan`)."""
 
-    __slots__ = ("Bs", "BsT", "bs", "Vn", "VnT", "vbn", "BBVn", "BBVnT", "blocks", "blocksT")
+    __slots__ = ("BBVn", "BBVnT", "Bs", "BsT", "Vn", "VnT", "blocks", "blocksT", "bs", "vbn")
 
     def __init__(self, layer, E, block_diagonal):
         n = float(layer["n"])
@@ -167,13 +167,12 @@ def _full_forward(plan, m, S, keep):
     for l, L in enumerate(plan.layers):
         mu_a = np.dot(L.Bs, mu) + L.bs
         Sig_a = L.sandwich(Sig)
-        H = mu_a.shape[0]
         dg = np.einsum("ii->i", Sig_a)                  # writable view of the diagonal
         dg += np.dot(L.Vn, mu * mu + np.diagonal(Sig)) + L.vbn
         K_a = np.dot(K, L.BsT)
         if l == last:
             if keep:
-                cache.append((mu, Sig, K, None))
+                cache.append((mu, None))
             return mu_a, Sig_a, K_a, cache
         v = dg.copy()
         mb, vb, vb_raw, Phi, Phim, phi, s, al = _relu(mu_a, v)
@@ -192,7 +191,7 @@ def _full_forward(plan, m, S, keep):
         np.einsum("ii->i", T)[...] = vb
         K_out = K_a * Phi[None, :]
         if keep:
-            cache.append((mu, Sig, K, (Sig_a, K_a, w, he, mb, vb_raw, Phi, Phim, phi, s, al)))
+            cache.append((mu, (Sig_a, K_a, w, he, mb, vb_raw, Phi, Phim, phi, s, al)))
         mu, Sig, K = mb, T, K_out
     raise AssertionError("unreachable")
 
@@ -203,7 +202,7 @@ def _full_backward(plan, cache, gM, gS, gK):
     g_mu_a, g_Sig_a, g_K_a = gM, gS, gK
     for l in range(len(plan.layers) - 1, -1, -1):
         L = plan.layers[l]
-        mu, Sig, K, relu = cache[l]
+        mu = cache[l][0]
         # ---- the linear layer: (mu, Sig, K) -> (mu_a, Sig_a, K_a)
         gdg = np.diagonal(g_Sig_a)
         t = np.dot(L.VnT, gdg)
@@ -214,7 +213,7 @@ def _full_backward(plan, cache, gM, gS, gK):
         if l == 0:
             return g_mu, g_Sig + g_K
         # ---- the ReLU of the layer before: (mu_a, Sig_a, K_a) of l-1 -> (mu, Sig, K)
-        Sig_a, K_a, w, he, mb, vb_raw, Phi, Phim, phi, s, al = cache[l - 1][3]
+        Sig_a, K_a, w, he, mb, vb_raw, Phi, Phim, phi, s, al = cache[l - 1][1]
         G = g_Sig.copy()
         g_vb = np.diagonal(g_Sig) * _max0_grad(vb_raw)
         np.einsum("ii->i", G)[...] = 0.0
