@@ -457,3 +457,61 @@ def test_kernel_imports_without_a_writable_cache(tmp_path):
     value, n_warn = out.stdout.split()
     assert float(value) == pytest.approx(ndtr(0.5), rel=1e-14)
     assert int(n_warn) >= 1
+
+
+# ----------------------------------------------------------------------------- divergence guard
+def test_divergence_guard_restores_only_the_broken_network():
+    from pilco_agent.models.pbp import _DivergenceGuard
+    X, Y = _dynamics_data(120, seed=3)
+    model = PBPModel(hidden=(20, 20), epochs=5, seed=0, divergence_guard=False).fit(X, Y)
+    net = model._net
+    xm, xs, ym, ys = model._stats
+    Xn1 = np.concatenate([(X - xm) / xs, np.ones((len(X), 1))], axis=1)
+    Yn = (Y - ym) / ys
+    guard = _DivergenceGuard(net, Xn1, Yn)
+    guard.after_epoch(5)
+    good = {k: net.to_rows(getattr(net, k)).copy() for k in _Net.FLAT}
+    # break network 0 (weights blown up, as a collapsed q(lambda) does), touch nothing of 1
+    rows = net.to_rows(net.M)
+    rows[0] *= 1e4
+    net.from_rows(rows, net.M)
+    net.a_lam[0] = 1.0 + 1e-9
+    before_1 = net.to_rows(net.M)[1].copy()
+    assert guard.finish() == {0: 5}
+    for k in _Net.FLAT:
+        np.testing.assert_array_equal(net.to_rows(getattr(net, k))[0], good[k][0])
+    np.testing.assert_array_equal(net.to_rows(net.M)[1], before_1)
+    assert net.a_lam[0] != 1.0 + 1e-9
+    # nothing broken: nothing restored
+    assert guard.finish() == {}
+
+
+def test_divergence_guard_on_pendulum_data_that_made_a_4x50_network_diverge(caplog):
+    """120 pendulum transitions (PBP-full agent, seed 2, iteration 3) on which the 4x50
+    network for the angular-velocity change blew up (training RMSE ~200x the targets' std):
+    with the guard every output fits better than the targets' mean and stays finite."""
+    data = np.load(Path(__file__).parent / "data" / "pbp_diverging_pendulum.npz")
+    X, Y, seed = data["X"], data["Y"], int(data["seed"])
+    model = PBPModel().fit(X, Y, rng=np.random.default_rng(seed))
+    mu, var = model.predict(X)
+    rel = np.sqrt(((mu - Y) ** 2).mean(axis=0)) / Y.std(axis=0)
+    assert np.all(np.isfinite(mu)) and np.all(np.isfinite(var))
+    assert np.all(rel <= 1.0), rel
+    info = model.fit_info
+    assert len(info["diverged_outputs"]) == len(info["restored_epochs"])
+    assert all(1 <= e <= 350 for e in info["restored_epochs"])
+    if info["diverged_outputs"]:
+        assert "diverged" in caplog.text
+    M, S, C = model.predict_moments(X[0], 1e-3 * np.eye(4))
+    assert np.all(np.isfinite(M)) and np.all(np.isfinite(S)) and np.all(np.isfinite(C))
+
+
+def test_divergence_guard_setting_is_checked_and_persisted():
+    with pytest.raises(TypeError, match="divergence_guard"):
+        PBPModel(divergence_guard="yes")
+    X, Y = _dynamics_data(60, seed=4)
+    m = PBPModel(hidden=(10,), epochs=3, seed=0, divergence_guard=False).fit(X, Y)
+    assert m.get_config()["divergence_guard"] is False
+    m2 = PBPModel.from_saved(m.get_config(), m.get_arrays())
+    assert m2.divergence_guard is False
+    np.testing.assert_array_equal(m2.predict(X)[0], m.predict(X)[0])

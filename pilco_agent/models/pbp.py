@@ -50,6 +50,7 @@ plain ``autograd.numpy`` statements as the tests' oracle.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 
@@ -67,12 +68,15 @@ except ImportError:          # numba missing: fall back on the numpy reference (
     _pbp_kernel = None
 from pilco_agent.models.base import DynamicsModel
 
+logger = logging.getLogger("pilco_agent")
+
 _A0 = 6.0          # Gamma(6, 6) hyper-priors (reference: a = 2 * n_samples, n_samples = 3)
 _B0 = 6.0
 _V_INIT = _B0 / (_A0 - 1.0)          # 1.2
 _SITE_V_INIT = (_A0 - 1.0) / _B0     # 5/6
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _PROPAGATIONS = ("full", "diagonal")
+_GUARD_EVERY = 1     # epochs between the divergence guard's checks (~30% of a fit's time)
 _CROSS_COVS = ("stein", "eq268")
 
 
@@ -369,6 +373,92 @@ def _consistent_output_cov(v_out, K, S_in):
     return explained + anp.diag(anp.maximum(v_out - anp.diag(explained), 0.0))
 
 
+def _point_forward(net, Xn):
+    """PBP's factorised forward pass at point inputs ``Xn [N, D]`` (normalised) through all
+    ``E`` networks: output means and variances ``([N, E], [N, E])``, normalised units."""
+    N, D = Xn.shape
+    E = net.E
+    # layout [E, units, N]: every layer is one batched matmul per moment
+    m = np.broadcast_to(Xn.T[None], (E, D, N))
+    v = None                                   # the input is deterministic
+    layers = list(zip(net.views(net.M), net.views(net.V)))
+    ones = np.ones((E, 1, N))
+    for l, (M, V) in enumerate(layers):
+        nin = M.shape[2]
+        m1 = np.concatenate([m, ones], axis=1)
+        ma = np.matmul(M, m1) / math.sqrt(nin)
+        if v is None:
+            va = np.matmul(V, m1 * m1) / nin
+        else:
+            v1 = np.concatenate([v, np.zeros((E, 1, N))], axis=1)
+            va = (np.matmul(M * M, v1) + np.matmul(V, m1 * m1 + v1)) / nin
+        if l == len(layers) - 1:
+            break
+        m, v, _, _, _, _ = pm.relu_moments(ma, va)
+    return ma[:, 0, :].T, va[:, 0, :].T
+
+
+class _DivergenceGuard:
+    """Per network: the training log-likelihood every ``_GUARD_EVERY`` epochs and a copy of the
+    state of the best of those epochs; :meth:`finish` restores the networks that diverged (see
+    ``PBPModel``)."""
+
+    def __init__(self, net, Xn1, Yn):
+        self.net, self.Xn, self.Yn = net, Xn1[:, :-1], Yn
+        self.best_ll = np.full(net.E, -np.inf)
+        self.best_ok = np.zeros(net.E, dtype=bool)      # best so far fits better than the mean
+        self.best_epoch = np.zeros(net.E, dtype=int)
+        self.best = self._state()
+
+    def _state(self):
+        net = self.net
+        rows = {k: net.to_rows(getattr(net, k)) for k in _Net.FLAT}
+        rows.update({k: getattr(net, k).copy() for k in _Net.ARRAYS[len(_Net.FLAT):]})
+        return rows
+
+    def _scores(self):
+        """``(log-likelihood per point [E], RMSE / std of the targets [E])``."""
+        with np.errstate(all="ignore"):
+            ma, va = _point_forward(self.net, self.Xn)
+            var = va + self.net.b_gam / (self.net.a_gam - 1.0)
+            r2 = (self.Yn - ma) ** 2
+            ll = np.mean(-0.5 * np.log(2 * np.pi * var) - 0.5 * r2 / var, axis=0)
+            rel = np.sqrt(r2.mean(axis=0)) / np.maximum(self.Yn.std(axis=0), 1e-12)
+        return np.where(np.isfinite(ll), ll, -np.inf), np.where(np.isfinite(rel), rel, np.inf)
+
+    def after_epoch(self, epoch):
+        ll, rel = self._scores()
+        ok = rel <= 1.0
+        # prefer epochs that fit better than the targets' mean, then the higher likelihood
+        better = (ok & ~self.best_ok) | ((ok == self.best_ok) & (ll > self.best_ll))
+        if better.any():
+            state = self._state()
+            for k, v in state.items():
+                self.best[k][better] = v[better]
+            self.best_ll[better] = ll[better]
+            self.best_ok[better] = ok[better]
+            self.best_epoch[better] = epoch
+
+    def finish(self) -> dict:
+        """Restore diverged networks; returns ``{output index: restored epoch}``."""
+        _, rel = self._scores()
+        bad = np.flatnonzero(~(rel <= 1.0))
+        if bad.size == 0:
+            return {}
+        net = self.net
+        for k in _Net.FLAT:
+            rows = net.to_rows(getattr(net, k))
+            rows[bad] = self.best[k][bad]
+            net.from_rows(rows, getattr(net, k))
+        for k in _Net.ARRAYS[len(_Net.FLAT):]:
+            getattr(net, k)[bad] = self.best[k][bad]
+        restored = {int(e): int(self.best_epoch[e]) for e in bad}
+        logger.warning("PBP: network(s) for output(s) %s diverged (training RMSE %s x the "
+                       "targets' std); restored to their best epoch(s) %s", list(restored),
+                       np.round(rel[bad], 3).tolist(), list(restored.values()))
+        return restored
+
+
 class PBPModel(DynamicsModel):
     """Bayesian ReLU network trained by probabilistic backpropagation, one per output.
 
@@ -395,12 +485,22 @@ class PBPModel(DynamicsModel):
     cross_cov : {"stein", "eq268"}
         ``C = Cov[x, f(x)]`` by Stein's lemma through the layers, or the thesis' eq. 2.68
         (only with ``propagation="diagonal"``).
+    divergence_guard : bool
+        Deep PBP networks can diverge on small data (seen on the pendulum with 4x50 units
+        and 120 transitions, with the reference's prior schedule too: ``q(lambda)`` collapses
+        and the weights blow up). With the guard (default), a network whose training RMSE
+        ends above the targets' standard deviation (worse than predicting their mean) or
+        non-finite is restored to its epoch of best training log-likelihood among those that
+        fit better than the mean (checked after every epoch), and a warning
+        is logged (``fit_info["diverged_outputs"]``, ``["restored_epochs"]``). A network
+        that did not diverge is left exactly as trained.
     """
 
     name = "pbp"
 
     def __init__(self, hidden=(50, 50, 50, 50), epochs=350, propagation="full",
-                 warm_start=False, seed=None, prior_block=256, cov_order=3, cross_cov="stein"):
+                 warm_start=False, seed=None, prior_block=256, cov_order=3, cross_cov="stein",
+                 divergence_guard=True):
         super().__init__()
         if isinstance(hidden, (int, np.integer)):
             hidden = (hidden,)
@@ -433,6 +533,10 @@ class PBPModel(DynamicsModel):
         self.prior_block = int(prior_block)
         self.cov_order = int(cov_order)
         self.cross_cov = cross_cov
+        if not isinstance(divergence_guard, (bool, np.bool_)):
+            raise TypeError(f"divergence_guard must be a bool, got "
+                            f"{type(divergence_guard).__name__}")
+        self.divergence_guard = bool(divergence_guard)
         self._net = None
         self._stats = None       # (x_mean, x_std, y_mean, y_std)
         self._layers = None      # stacked layers for moment propagation
@@ -477,14 +581,20 @@ class PBPModel(DynamicsModel):
         Xn = np.concatenate([(X - xm) / xs, np.ones((N, 1))], axis=1)
         Yn = (Y - ym) / ys
         trainer = _ADFTrainer(self._net)
+        guard = _DivergenceGuard(self._net, Xn, Yn) if self.divergence_guard else None
         t0 = time.perf_counter()
-        for _ in range(self.epochs):
+        for epoch in range(1, self.epochs + 1):
             trainer.epoch(Xn, Yn, rng.permutation(N))
             trainer.refine_prior(self.prior_block)
+            if guard is not None and epoch % _GUARD_EVERY == 0:
+                guard.after_epoch(epoch)
+        restored = guard.finish() if guard is not None else {}
         seconds = time.perf_counter() - t0
         self._build_layers()
         net = self._net
         self.fit_info = {
+            "diverged_outputs": sorted(int(e) for e in restored),
+            "restored_epochs": [int(restored[e]) for e in sorted(restored)],
             "epochs": self.epochs,
             "n_points": int(N),
             "warm_started": bool(warm),
@@ -524,23 +634,9 @@ class PBPModel(DynamicsModel):
         D = self.input_dim
         X = as_float_array(X, "X", ndim=2, shape=(None, D))
         xm, xs, ym, ys = self._stats
-        net = self._net
-        N, E = X.shape[0], net.E
-        m = np.broadcast_to(((X - xm) / xs)[:, None, :], (N, E, D))
-        v = np.zeros((N, E, D))
-        layers = list(zip(net.views(net.M), net.views(net.V)))
-        for l, (M, V) in enumerate(layers):
-            nin = M.shape[2]
-            m1 = np.concatenate([m, np.ones((N, E, 1))], axis=2)
-            v1 = np.concatenate([v, np.zeros((N, E, 1))], axis=2)
-            ma = np.einsum("eij,nej->nei", M, m1) / math.sqrt(nin)
-            va = (np.einsum("eij,nej->nei", M * M, v1)
-                  + np.einsum("eij,nej->nei", V, m1 * m1 + v1)) / nin
-            if l == len(layers) - 1:
-                break
-            m, v, _, _, _, _ = pm.relu_moments(ma, va)
-        mean = ma[:, :, 0] * ys + ym
-        var = va[:, :, 0] * ys ** 2
+        ma, va = _point_forward(self._net, (X - xm) / xs)
+        mean = ma * ys + ym
+        var = va * ys ** 2
         if include_noise:
             var = var + self.noise_variance()[None, :]
         return mean, var
@@ -589,7 +685,8 @@ class PBPModel(DynamicsModel):
         return {"hidden": list(self.hidden), "epochs": self.epochs,
                 "propagation": self.propagation, "warm_start": self.warm_start,
                 "seed": self.seed, "prior_block": self.prior_block,
-                "cov_order": self.cov_order, "cross_cov": self.cross_cov}
+                "cov_order": self.cov_order, "cross_cov": self.cross_cov,
+                "divergence_guard": self.divergence_guard}
 
     def get_arrays(self):
         self._require_fitted()
