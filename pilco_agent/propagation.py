@@ -144,17 +144,30 @@ class Trajectory:
     action_covs: np.ndarray = field(default=None)
 
 
-def _steps(params, model, policy, cost, m0, S0, horizon, layout, check=None):
+def _steps(params, model, policy, cost, m0, S0, horizon, layout, check=None, context=""):
     """Yield ``(m_t, S_t, E[c_t], Var[c_t], mu_u, S_u)`` for ``t = 1..horizon``, computing the
     angle features of each state once for both the cost and the next step; ``check(t, m, S)``
-    (numpy values only) runs on each new state before anything else uses it."""
+    (numpy values only) runs on each new state before anything else uses it, and with it a
+    step whose model or policy refuses its (non-finite) inputs raises
+    :class:`CovarianceError` naming the step and the state it started from."""
     prepared = policy.prepare(policy.get_params() if params is None else params)
     share = tuple(cost.angle_dims) == tuple(layout.angle_dims)
     m, S = m0, S0
     feats = None
     for t in range(1, int(horizon) + 1):
-        m, S, mu_u, S_u = propagate(m, S, model, policy, layout, prepared=prepared,
-                                    features=feats)
+        try:
+            m_prev, S_prev = m, S
+            m, S, mu_u, S_u = propagate(m, S, model, policy, layout, prepared=prepared,
+                                        features=feats)
+        except (ValueError, FloatingPointError) as exc:
+            if check is None:
+                raise
+            where = (f"{context}: " if context else "") + f"the {type(model).__name__} rollout"
+            raise CovarianceError(
+                f"{where} broke down at step {t} ({exc}); it started from a predicted state "
+                f"with mean {np.asarray(m_prev).tolist()} and largest variance "
+                f"{float(np.max(np.diag(S_prev))):.3g}: the model's predictions diverge "
+                f"along this trajectory") from exc
         if check is not None:
             check(t, m, S)
         if share:
@@ -175,7 +188,8 @@ def rollout(model, policy, cost, m0, S0, horizon: int, layout: StateLayout,
     and ``context`` (the agent passes its iteration)."""
     m0, S0 = check_mean_cov(m0, S0, layout.state_dim, "initial state")
     out = list(_steps(params, model, policy, cost, m0, S0, horizon, layout,
-                      check=lambda t, m, S: check_state(t, m, S, model, context)))
+                      check=lambda t, m, S: check_state(t, m, S, model, context),
+                      context=context))
     U = layout.action_dim
     return Trajectory(np.array([m0] + [o[0] for o in out]),
                       np.array([S0] + [o[1] for o in out]),

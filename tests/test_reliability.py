@@ -306,3 +306,30 @@ def test_jitter_escalation_is_logged_and_counted(caplog):
     assert any("jitter" in r.getMessage() for r in caplog.records)
     M, V, _ = gp.predict_moments(np.zeros(2), 0.1 * np.eye(2))
     assert np.all(np.isfinite(M)) and np.all(np.isfinite(V))
+
+
+class DivergingGP(GPModel):
+    """A GP whose moment function refuses its input from the third call of a rollout on, as
+    a model does when the predicted states have run off to non-finite inputs."""
+
+    calls = 0
+
+    def predict_moments(self, m, S):
+        DivergingGP.calls += 1
+        if DivergingGP.calls >= 3:
+            raise ValueError("input mean contains NaN or inf")
+        return super().predict_moments(m, S)
+
+
+def test_a_rollout_whose_model_refuses_its_inputs_names_the_step_and_state():
+    from pilco_agent.propagation import rollout
+    a = PilcoAgent("linear", make_env(), seed=0, horizon=5, opt_max_iter=1)
+    a.learn(n_iterations=1)
+    gp = DivergingGP.from_hyperparameters(a.model.X, a.model.Y, a.model.lengthscales,
+                                          a.model.signal_variance, a.model.noise_variance)
+    DivergingGP.calls = 0
+    m0, S0 = a.start_distribution()
+    with pytest.raises(CovarianceError, match=r"iteration 9: the DivergingGP rollout broke down "
+                                              r"at step 3 \(input mean contains NaN or inf\); "
+                                              r"it started from a predicted state with mean"):
+        rollout(gp, a.policy, a.cost, m0, S0, 5, a.layout, context="iteration 9")
