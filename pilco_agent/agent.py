@@ -499,7 +499,7 @@ class PilcoAgent:
             "iteration": self.iteration, "n_data": int(len(self.states)),
             "timesteps": int(self.num_timesteps), "horizon": int(planned_horizon),
             "next_horizon": int(self.horizon), "horizon_extended": bool(extended),
-            "trial_steps": int(len(trial["states"])),
+            "trial_steps": len(trial["states"]),
             "predicted_return": J,
             # the prediction over the steps the trial really ran (the planning horizon may be
             # longer), comparable with trial_return

@@ -56,11 +56,11 @@ import time
 
 import autograd.numpy as anp
 import numpy as np
-import scipy.special as sps
 
 from pilco_agent._validation import as_float_array, check_mean_cov, check_training_data
 from pilco_agent.models import _pbp_moments as pm
 from pilco_agent.models import _pbp_vjp
+from pilco_agent.models._pbp_vjp import _relu as relu_point_moments
 
 try:
     from pilco_agent.models import _pbp_kernel
@@ -223,17 +223,7 @@ class _ADFTrainer:
             va *= 1.0 / n[l]
             if l == L - 1:
                 break
-            s = np.sqrt(va)
-            al = ma / s
-            Phi = sps.ndtr(al)
-            Phim = sps.ndtr(-al)
-            logphi = -0.5 * al * al - _LOG_SQRT_2PI
-            phi = np.exp(logphi)
-            gam = np.exp(logphi - sps.log_ndtr(al))
-            vp = ma + s * gam
-            mb = Phi * vp
-            vb = mb * vp * Phim + Phi * va * (1.0 - gam * (gam + al))
-            np.maximum(vb, 0.0, out=vb)
+            mb, vb, _, Phi, Phim, phi, s, _ = relu_point_moments(ma, va)
             mz[l + 1][:, :-1] = mb
             vz[l + 1][:, :-1] = vb
             cache.append((Phi, Phim, phi, s, mb))
