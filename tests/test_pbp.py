@@ -283,6 +283,7 @@ def test_constant_target_and_duplicate_inputs():
     mean, var = model.predict(X[:5])
     assert np.all(np.isfinite(mean)) and np.all(np.isfinite(var))
     np.testing.assert_allclose(mean[:, 0], 3.0, atol=1e-3)          # std 0 -> 1: y' = 3 + ~0
+    assert model.fit_info["diverged_outputs"] == []                  # no false alarm
     X2 = np.column_stack([X, np.ones(50)])                            # constant input column
     PBPModel(hidden=(5,), epochs=3, seed=0).fit(X2, Y).predict(X2)
 

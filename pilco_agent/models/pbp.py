@@ -413,7 +413,8 @@ class _DivergenceGuard:
             var = va + self.net.b_gam / (self.net.a_gam - 1.0)
             r2 = (self.Yn - ma) ** 2
             ll = np.mean(-0.5 * np.log(2 * np.pi * var) - 0.5 * r2 / var, axis=0)
-            rel = np.sqrt(r2.mean(axis=0)) / np.maximum(self.Yn.std(axis=0), 1e-12)
+            sd = self.Yn.std(axis=0)                 # 1 after standardisation, 0 if constant
+            rel = np.sqrt(r2.mean(axis=0)) / np.where(sd > 1e-12, sd, 1.0)
         return np.where(np.isfinite(ll), ll, -np.inf), np.where(np.isfinite(rel), rel, np.inf)
 
     def after_epoch(self, epoch):
