@@ -76,7 +76,6 @@ _V_INIT = _B0 / (_A0 - 1.0)          # 1.2
 _SITE_V_INIT = (_A0 - 1.0) / _B0     # 5/6
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _PROPAGATIONS = ("full", "diagonal")
-_GUARD_EVERY = 1     # epochs between the divergence guard's checks (~30% of a fit's time)
 _CROSS_COVS = ("stein", "eq268")
 
 
@@ -389,9 +388,9 @@ def _point_forward(net, Xn):
 
 
 class _DivergenceGuard:
-    """Per network: the training log-likelihood every ``_GUARD_EVERY`` epochs and a copy of the
-    state of the best of those epochs; :meth:`finish` restores the networks that diverged (see
-    ``PBPModel``)."""
+    """Per network: the training log-likelihood after every epoch (~30% of a fit's time) and a
+    copy of the state of the best epoch; :meth:`finish` restores the networks that diverged
+    (see ``PBPModel``)."""
 
     def __init__(self, net, Xn1, Yn):
         self.net, self.Xn, self.Yn = net, Xn1[:, :-1], Yn
@@ -432,7 +431,7 @@ class _DivergenceGuard:
 
     def finish(self) -> dict:
         """Restore diverged networks; returns ``{output index: restored epoch}``."""
-        _, rel = self._scores()
+        _, rel = self._scores()          # the current state (one forward pass per fit)
         bad = np.flatnonzero(~(rel <= 1.0))
         if bad.size == 0:
             return {}
@@ -577,7 +576,7 @@ class PBPModel(DynamicsModel):
         for epoch in range(1, self.epochs + 1):
             trainer.epoch(Xn, Yn, rng.permutation(N))
             trainer.refine_prior(self.prior_block)
-            if guard is not None and epoch % _GUARD_EVERY == 0:
+            if guard is not None:
                 guard.after_epoch(epoch)
         restored = guard.finish() if guard is not None else {}
         seconds = time.perf_counter() - t0
