@@ -208,6 +208,10 @@ def build_parser() -> argparse.ArgumentParser:
                                              "\": 500}'")
     p.add_argument("--grid", type=_positive, default=25,
                    help="phase-portrait grid points per axis (default 25)")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: write the tables, figures and report from the runs "
+                        "already in OUT/results.jsonl (e.g. while the sweep still runs); the "
+                        "report lists the planned runs still missing")
     _add_eval(p)
     _add_backend(p)
     return parser
@@ -358,7 +362,7 @@ def _cmd_reproduce(args) -> int:
                     pilco_kwargs=args.pilco_kwargs, dynamics_kwargs=dict(args.dynamics_kwargs),
                     sb3_kwargs=dict(args.sb3_kwargs), backend=args.backend, n_jobs=args.n_jobs,
                     scheduler=args.scheduler, grid={"n": args.grid}, eval_seed=args.eval_seed,
-                    sb3_trials=args.sb3_trials)
+                    sb3_trials=args.sb3_trials, report_only=args.report_only)
     print(f"wrote {len(out['files'])} files to {args.out}/ (report: "
           f"{os.path.join(args.out, 'report.md')})")
     return 0

@@ -112,3 +112,15 @@ def test_reproduce_end_to_end(tmp_path, capsys):
     # rerunning resumes: nothing is run again, the outputs are rewritten from the records
     assert main(args) == 0
     assert (out / "results.jsonl").read_text().splitlines() == results
+    assert "Partial" not in (out / "report.md").read_text()
+    # --report-only with a third seed planned: runs nothing, says what is missing
+    wider = [a if a != "2" or args[i - 1] != "--trials" else "3" for i, a in enumerate(args)]
+    assert main(wider + ["--report-only"]) == 0
+    assert (out / "results.jsonl").read_text().splitlines() == results
+    report = (out / "report.md").read_text()
+    assert "**Partial: 14 of 21 planned runs are finished.**" in report
+    assert "| gp seeds 2;" not in report and "gp seeds 2;" in report and "ppo seeds 2." in report
+    # nothing finished yet: a clear error, not an empty report
+    empty = [a if a != str(out) else str(tmp_path / "empty") for a in args]
+    assert main(empty + ["--report-only"]) == 2
+    assert "holds no finished run" in capsys.readouterr().err

@@ -107,7 +107,7 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
               sb3_budget=20_000, eval_every=1000, eval_episodes=10, pilco_kwargs=None,
               dynamics_kwargs=None, sb3_kwargs=None, backend="joblib", n_jobs=2,
               scheduler=None, client=None, progress=True, grid=None,
-              eval_seed=10_000, sb3_trials=None) -> dict:
+              eval_seed=10_000, sb3_trials=None, report_only=False) -> dict:
     """Run (or resume) the assessment and write every table, figure and the report.
 
     ``trials`` seeds per agent (0, 1, ...); ``models``: PILCO dynamics (``gp``, ``pbp`` = both
@@ -116,15 +116,22 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
     ``eval_every``; ``pilco_kwargs``: PilcoAgent overrides for every model;
     ``dynamics_kwargs``: ``{model: kwargs}``; ``sb3_kwargs``: ``{name: kwargs}``;
     ``sb3_trials``: seeds per SB3 agent (default ``trials``; SB3 runs cost far more wall clock
-    than PILCO's on a small machine). Returns
-    ``{"files": [...], "aggregate": ..., "runs": [...]}``.
+    than PILCO's on a small machine); ``report_only``: run nothing, write the outputs from the
+    runs already in ``OUT/results.jsonl`` (the report says how many of the planned runs are
+    missing; e.g. while a sweep is still running, or to join sweeps run agent by agent).
+    Returns ``{"files": [...], "aggregate": ..., "runs": [...]}``.
     """
     os.makedirs(out_dir, exist_ok=True)
     exp = build_experiment(trials, models, sb3, iterations, sb3_budget, eval_every,
                            eval_episodes, pilco_kwargs, dynamics_kwargs, sb3_kwargs, grid=grid,
                            eval_seed=eval_seed, sb3_trials=sb3_trials)
-    runs = run_experiment(exp, os.path.join(out_dir, "results.jsonl"), backend=backend,
-                          n_jobs=n_jobs, scheduler=scheduler, client=client, progress=progress)
+    results = os.path.join(out_dir, "results.jsonl")
+    runs = run_experiment(exp, results, backend=backend, n_jobs=n_jobs, scheduler=scheduler,
+                          client=client, progress=progress,
+                          max_runs=0 if report_only else None)
+    if not runs:
+        raise ValueError(f"report_only: {results} holds no finished run of this experiment "
+                         "(same agents, settings and seeds); run it first")
     return write_outputs(out_dir, runs, exp, iterations, progress=progress)
 
 
@@ -216,7 +223,7 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
     with open(path("table_4_2.md"), "w") as fh:
         fh.write(t42 + "\n\n" + ratio_md + "\n")
 
-    report = _report(t41, t42, ratio_md, files, exp, P, runs)
+    report = _report(t41, t42, ratio_md, files, exp, P, runs, _missing_runs(exp, runs))
     with open(path("report.md"), "w") as fh:
         fh.write(report)
     return {"files": files, "aggregate": agg, "runs": runs}
@@ -284,11 +291,28 @@ def _ratio_table(ratios) -> str:
     return "\n".join(rows)
 
 
-def _report(t41, t42, ratio_md, files, exp, P, runs) -> str:
+def _missing_runs(exp, runs) -> dict:
+    """``{agent label: [seeds]}`` of the planned runs without a record."""
+    have = {r["key"] for r in runs}
+    missing = {}
+    for t in exp.tasks():
+        if t["key"] not in have:
+            missing.setdefault(t["agent"], []).append(t["seed"])
+    return missing
+
+
+def _report(t41, t42, ratio_md, files, exp, P, runs, missing=None) -> str:
     names = [os.path.basename(f) for f in files]
     seeds = exp.seeds
-    lines = [
-        "# Reproduction of the thesis' assessment (chapter 4)", "",
+    lines = ["# Reproduction of the thesis' assessment (chapter 4)", ""]
+    if missing:
+        n_missing = sum(len(v) for v in missing.values())
+        lines += [(f"**Partial: {len(runs)} of {len(runs) + n_missing} planned runs are "
+                   "finished.** Missing: " + "; ".join(
+                       f"{a} seeds {', '.join(map(str, s))}" for a, s in missing.items())
+                   + ". Every table and figure below is over the finished runs only; rerun "
+                   "the same command without `--report-only` to finish the sweep."), ""]
+    lines += [
         (f"{len(runs)} runs: agents {', '.join(a.label for a in exp.agents)}; seeds "
         f"{seeds[0]}..{seeds[-1]} ({len(seeds)} per agent"
         + "".join(f"; {a.label}: {len(a.seeds)}" for a in exp.agents if a.seeds is not None)
