@@ -104,6 +104,19 @@ def test_run_summary_aggregate_and_learning_curve_hand_computed():
     r = interaction_ratio(curves, "a")                  # target = a's final rate 0.7
     assert r["a"]["seconds"] == 12.0 and r["b"]["seconds"] == 100.0
     assert r["b"]["ratio"] == pytest.approx(100.0 / 12.0)
+    assert r["a"]["ratio_above"] is None and r["a"]["best_rate"] == pytest.approx(0.7)
+    never = interaction_ratio(curves, "a", rate=0.9)    # a itself never reaches 0.9: no ratio
+    assert never["a"]["seconds"] is None and never["a"]["ratio_above"] is None
+    assert never["b"]["seconds"] == 100.0 and never["b"]["ratio"] is None
+    r = interaction_ratio({"a": c, "slow": {"seconds": [100.0, 300.0],
+                                            "success_rate": [0.0, 0.5]}}, "a")
+    assert r["slow"]["seconds"] is None and r["slow"]["max_seconds"] == 300.0
+    assert r["slow"]["ratio_above"] == pytest.approx(300.0 / 12.0)    # a bound, not a ratio
+    assert r["slow"]["best_rate"] == 0.5
+    from pilco_agent.harness.reproduce import _ratio_table
+    table = _ratio_table(r)
+    assert "| slow | 0.70 | not reached in 300 s | > 25 | 0.50 |" in table
+    assert "| a | 0.70 | 12.0 s | 1.0 | 0.70 |" in table
     ev = evaluation_summary([{"success": True, "completion_time": 1.0, "J": 3.0},
                              {"success": False, "completion_time": None, "J": 5.0}])
     assert ev["success_rate"] == 0.5 and ev["J_mean"] == 4.0 and ev["completion_time"] == 1.0

@@ -154,15 +154,25 @@ def seconds_to_reach(curve: dict, rate: float):
 
 def interaction_ratio(curves: dict, reference: str, rate: float | None = None) -> dict:
     """For every agent: seconds of interaction to reach ``rate`` (default: the reference's
-    final success rate) and the ratio to the reference's seconds."""
+    final success rate) and the ratio to the reference's seconds.
+
+    An agent that never reaches it gets ``seconds = None`` and, as a bound, ``ratio_above``: the
+    longest interaction it was evaluated at over the reference's seconds (reaching the rate
+    would take more than that); ``best_rate`` is the highest rate its curve reached.
+    """
     ref = curves[reference]
     target = ref["success_rate"][-1] if rate is None else float(rate)
     ref_t = seconds_to_reach(ref, target) if target > 0 else None
     out = {}
     for name, c in curves.items():
         t = seconds_to_reach(c, target) if target > 0 else None
+        longest = float(c["seconds"][-1]) if c["seconds"] else None
         out[name] = {"target_rate": target, "seconds": t,
-                     "ratio": (t / ref_t) if (t is not None and ref_t) else None}
+                     "ratio": (t / ref_t) if (t is not None and ref_t) else None,
+                     "best_rate": float(max(c["success_rate"])) if c["success_rate"] else None,
+                     "max_seconds": longest,
+                     "ratio_above": (longest / ref_t) if (t is None and ref_t and longest)
+                     else None}
     return out
 
 

@@ -282,12 +282,17 @@ def _runs_cell(a) -> str:
 
 
 def _ratio_table(ratios) -> str:
-    rows = ["| agent | target success rate (GP's final) | interaction to reach it | ratio to GP |",
-            "|---|---|---|---|"]
+    rows = ["| agent | target success rate (GP's final) | interaction to reach it | ratio to GP "
+            "| best success rate reached |", "|---|---|---|---|---|"]
     for name, r in ratios.items():
-        rows.append(f"| {name} | {fmt(r['target_rate'])} | "
-                    f"{fmt(r['seconds'], '.1f', 'not reached')}"
-                    f"{' s' if r['seconds'] is not None else ''} | {fmt(r['ratio'], '.1f')} |")
+        if r["seconds"] is not None:
+            reach, ratio = f"{r['seconds']:.1f} s", fmt(r["ratio"], ".1f")
+        else:
+            reach = (f"not reached in {r['max_seconds']:.0f} s" if r.get("max_seconds")
+                     else "not reached")
+            ratio = f"> {r['ratio_above']:.0f}" if r.get("ratio_above") else "-"
+        rows.append(f"| {name} | {fmt(r['target_rate'])} | {reach} | {ratio} | "
+                    f"{fmt(r.get('best_rate'))} |")
     return "\n".join(rows)
 
 
