@@ -1,0 +1,234 @@
+"""The fast CP moments (:mod:`pilco_agent.models._cp_vjp`) against their references.
+
+Oracles: the ``autograd.numpy`` statements of :func:`cp_moments` (through
+:meth:`ConvolutionProcessModel._predict_moments_reference`) for values and autograd gradients,
+central finite differences of the fast forward pass for the hand-written VJP, and a pendulum
+expected return's value and policy gradient through the reference model.  The moments against
+Monte Carlo are tested in ``tests/test_convolution.py`` (through the fast path, which
+``predict_moments`` now is).
+"""
+from __future__ import annotations
+
+import autograd
+import autograd.numpy as anp
+import numpy as np
+import pytest
+
+from pilco_agent.models import _cp_vjp
+from pilco_agent.models.convolution import ConvolutionProcessModel, cp_moments
+from tests.mc import random_cov
+
+D = 4
+
+
+def _params(rng, E, R, D):
+    return {"log_alpha": rng.normal(0.0, 0.3, R),
+            "amplitude": rng.normal(0.0, 1.0, (E, R)),
+            "log_lambda_u": np.log(rng.uniform(0.4, 2.0, (R, D))),
+            "log_lambda_smooth": np.log(rng.uniform(0.05, 0.6, (E, R, D))),
+            "log_noise": np.log(np.full(E, 1e-3))}
+
+
+def _model(E, R, N=30, seed=0):
+    rng = np.random.default_rng(seed + 10 * E + R)
+    X = rng.uniform(-2.0, 2.0, (N, D))
+    Y = np.stack([np.sin((1.0 + 0.3 * e) * X[:, 0]) + 0.4 * e * X[:, -1] * X[:, 1]
+                  for e in range(E)], axis=1)
+    return ConvolutionProcessModel(n_latent=R).condition(X, Y, _params(rng, E, R, D))
+
+
+@pytest.fixture(scope="module")
+def models():
+    return {(E, R): _model(E, R) for E in (2, 3) for R in (1, 2)}
+
+
+def _inputs(seed):
+    """Several inputs: moderate, broad, near-singular, a point input, far from the data."""
+    rng = np.random.default_rng(seed)
+    m = rng.normal(0.0, 0.7, D)
+    return [(m, random_cov(rng, D, 0.3)),
+            (rng.normal(0.0, 1.0, D), random_cov(rng, D, 3.0)),
+            (m, random_cov(rng, D, 0.5, condition=1e10)),
+            (m, np.zeros((D, D))),
+            (np.array([4.0, -3.5, 3.0, 5.0]), random_cov(rng, D, 0.2))]
+
+
+def _contract(fn, cot):
+    def f(m, S):
+        return sum(anp.sum(o * g) for o, g in zip(fn(m, S), cot))
+    return f
+
+
+def _cotangents(rng, E):
+    return rng.standard_normal(E), rng.standard_normal((E, E)), rng.standard_normal((D, E))
+
+
+def _close(a, b, rtol, atol=0.0):
+    assert a.shape == b.shape
+    assert np.all(np.isfinite(a))
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * np.max(np.abs(b)) + atol)
+
+
+def _cov_roundoff(model, m, S):
+    """Round-off scale of ``Cov = Ups + sum W Q - M M^T``: ``eps max_ij sum |W Q|`` over the
+    terms of the sum.  Fitted-like conditioning (noise 1e-3) makes ``W ~ (K + Sigma)^-1`` large
+    and the sum cancels by up to 1e8 (a point input at E = 3: terms of 4e6, result 0.05), so
+    two correct evaluations in different summation orders (also ``cp_moments`` and
+    ``cp_moments_reference``) differ by a fraction of this, not by 1e-10 of ``Cov``."""
+    plan = _cp_vjp.Plan(model._X, model._beta, model._W, model._params)
+    Eq = _cp_vjp.forward(plan, m, S, keep=True)[3]["Eq"]
+    terms = np.abs(plan.cc[:, None] * Eq.reshape(plan.P, -1)) @ np.abs(plan.Wr)   # [P, E^2]
+    return np.finfo(float).eps * np.max(terms.ravel() @ plan.scatter)
+
+
+@pytest.mark.parametrize("E,R", [(2, 1), (2, 2), (3, 1), (3, 2)])
+def test_values_and_gradients_match_the_autograd_reference(models, E, R):
+    model = models[(E, R)]
+    rng = np.random.default_rng(E + 7 * R)
+    for m, S in _inputs(E * R):
+        new = model.predict_moments(m, S)
+        ref = model._predict_moments_reference(m, S)
+        _close(new[0], ref[0], 1e-10)
+        _close(new[1], ref[1], 1e-10, atol=4.0 * _cov_roundoff(model, m, S))
+        _close(new[2], ref[2], 1e-10)
+        cot = _cotangents(rng, E)
+        g_new = autograd.grad(_contract(model.predict_moments, cot), (0, 1))(m, S)
+        g_ref = autograd.grad(_contract(model._predict_moments_reference, cot), (0, 1))(m, S)
+        for a, b in zip(g_new, g_ref):
+            _close(a, b, 1e-8)
+
+
+def test_gradient_of_every_entry_of_a_non_symmetric_S(models):
+    """The VJP is that of the formulas as functions of every entry of ``S`` (no
+    symmetrisation of the input), as autograd gives on :func:`cp_moments`."""
+    model = models[(2, 2)]
+    rng = np.random.default_rng(3)
+    plan = _cp_vjp.Plan(model._X, model._beta, model._W, model._params)
+    m = rng.normal(0.0, 0.5, D)
+    S = random_cov(rng, D, 0.4) + 0.05 * rng.standard_normal((D, D))
+    cot = _cotangents(rng, 2)
+    ref_fn = lambda m, S: cp_moments(m, S, model._X, model._beta, model._W, model._params)
+    new_fn = lambda m, S: _cp_vjp.moments(plan, m, S)
+    for a, b in zip(new_fn(m, S), ref_fn(m, S)):
+        _close(a, b, 1e-10)
+    g_new = autograd.grad(_contract(new_fn, cot), (0, 1))(m, S)
+    g_ref = autograd.grad(_contract(ref_fn, cot), (0, 1))(m, S)
+    assert np.max(np.abs(g_ref[1] - g_ref[1].T)) > 1e-3 * np.max(np.abs(g_ref[1]))
+    for a, b in zip(g_new, g_ref):
+        _close(a, b, 1e-8)
+
+
+@pytest.mark.parametrize("E,R", [(2, 1), (3, 2)])
+def test_vjp_matches_central_finite_differences(models, E, R):
+    """Every entry of ``m`` and of ``S`` (a general matrix), through the fast forward pass."""
+    model = models[(E, R)]
+    plan = _cp_vjp.Plan(model._X, model._beta, model._W, model._params)
+    rng = np.random.default_rng(5)
+    m, S = rng.normal(0.0, 0.6, D), random_cov(rng, D, 0.4)
+    cot = _cotangents(rng, E)
+
+    def J(m, S):
+        return sum(np.sum(o * g) for o, g in zip(_cp_vjp.forward(plan, m, S)[:3], cot))
+
+    cache = _cp_vjp.forward(plan, m, S, keep=True)[3]
+    gm, gS = _cp_vjp.backward(plan, cache, *cot)
+    h = 1e-6
+    scale = max(np.max(np.abs(gm)), np.max(np.abs(gS)))
+    for i in range(D):
+        e = np.zeros(D)
+        e[i] = h
+        fd = (J(m + e, S) - J(m - e, S)) / (2 * h)
+        assert gm[i] == pytest.approx(fd, rel=1e-6, abs=1e-7 * scale)
+        for j in range(D):
+            Eij = np.zeros((D, D))
+            Eij[i, j] = h
+            fd = (J(m, S + Eij) - J(m, S - Eij)) / (2 * h)
+            assert gS[i, j] == pytest.approx(fd, rel=1e-6, abs=1e-7 * scale)
+
+
+def test_one_traced_argument_and_recomputed_q(models, monkeypatch):
+    """Only ``S`` or only ``m`` traced; the backward recomputing ``exp(log Q)`` (forward told
+    not to keep it) gives the same gradient; a VJP maker handed an output that is not the
+    pending one recomputes the forward pass."""
+    model = models[(3, 1)]
+    rng = np.random.default_rng(8)
+    m, S = rng.normal(0.0, 0.5, D), random_cov(rng, D, 0.3)
+    cot = _cotangents(rng, 3)
+    f_new = _contract(model.predict_moments, cot)
+    f_ref = _contract(model._predict_moments_reference, cot)
+    gS_ref = autograd.grad(lambda S_: f_ref(m, S_))(S)
+    gm_ref = autograd.grad(lambda m_: f_ref(m_, S))(m)
+    _close(autograd.grad(lambda S_: f_new(m, S_))(S), gS_ref, 1e-8)
+    _close(autograd.grad(lambda m_: f_new(m_, S))(m), gm_ref, 1e-8)
+    kept = autograd.grad(f_new, (0, 1))(m, S)
+    monkeypatch.setattr(_cp_vjp, "KEEP_Q_MAX_ENTRIES", 0)
+    plan = model._cp_plan
+    assert _cp_vjp.forward(plan, m, S, keep=True)[3]["Eq"] is None
+    again = autograd.grad(f_new, (0, 1))(m, S)
+    for a, b in zip(again, kept):
+        np.testing.assert_array_equal(a, b)
+    flat = _cp_vjp._moments_flat(m, S, plan)           # plain call: nothing pending
+    vjp = _cp_vjp._moments_vjp((0, 1), flat.copy(), (m, S, plan), {})
+    E = 3
+    g = np.concatenate([cot[0], cot[1].ravel(), cot[2].ravel()])
+    gm, gS = vjp(g)
+    _close(gm, gm_ref, 1e-8)
+    _close(gS, gS_ref, 1e-8)
+    assert flat.shape == (E + E * E + D * E,)
+
+
+def test_plan_follows_reconditioning_and_saved_models(models):
+    model = _model(2, 1, N=20, seed=4)
+    rng = np.random.default_rng(9)
+    m, S = rng.normal(0.0, 0.5, D), random_cov(rng, D, 0.3)
+    first = model.predict_moments(m, S)
+    plan = model._cp_plan
+    X2 = rng.uniform(-2.0, 2.0, (25, D))
+    model.condition(X2, np.stack([np.cos(X2[:, 0]), X2[:, 1] * X2[:, 2]], 1), model.params)
+    second = model.predict_moments(m, S)
+    assert model._cp_plan is not plan
+    for a, b in zip(second, model._predict_moments_reference(m, S)):
+        _close(a, b, 1e-10)
+    assert not np.allclose(first[0], second[0])
+    again = ConvolutionProcessModel.from_saved(model.get_config(), model.get_arrays())
+    for a, b in zip(again.predict_moments(m, S), second):
+        _close(a, b, 1e-12)
+    with pytest.raises(ValueError, match="input"):
+        model.predict_moments(np.full(D, np.nan), S)
+
+
+class _Reference:
+    """A ConvolutionProcessModel seen through its reference autograd statements."""
+
+    def __init__(self, model):
+        self.model = model
+        self.input_dim, self.output_dim = model.input_dim, model.output_dim
+
+    def predict_moments(self, m, S):
+        return self.model._predict_moments_reference(m, S)
+
+
+def test_rollout_value_and_policy_gradient_match_the_reference():
+    """A 15-step pendulum return and its gradient in the policy parameters with a fitted CP,
+    fast model vs the reference statements."""
+    gym = pytest.importorskip("gymnasium")
+    import pilco_agent  # noqa: F401  (registers the environments)
+    from pilco_agent import PilcoAgent
+    from pilco_agent.propagation import expected_return
+
+    agent = PilcoAgent("rbf", gym.make("pilco/PendulumODE-v0"), seed=0)
+    while agent.num_timesteps < 80:
+        agent._store_trial(agent._run_trial(40, random=True))
+    X, Y = agent.training_data()
+    agent.policy.initialize(np.random.default_rng(0), **agent._policy_init_kwargs())
+    m0, S0 = agent.start_distribution()
+    p = agent.policy.get_params()
+    model = ConvolutionProcessModel(n_latent=1, n_restarts=0, max_iter=40, seed=0).fit(X, Y)
+    vals = [autograd.value_and_grad(
+        lambda x, mod=mod: expected_return(x, mod, agent.policy, agent.cost, m0, S0, 15,
+                                           agent.layout))(p)
+        for mod in (model, _Reference(model))]
+    (J, g), (J_ref, g_ref) = vals
+    assert J == pytest.approx(J_ref, rel=1e-10)
+    assert np.linalg.norm(g_ref) > 0
+    np.testing.assert_allclose(g, g_ref, rtol=1e-7, atol=1e-9 * np.max(np.abs(g_ref)))
