@@ -39,7 +39,7 @@ def _model(E, R, N=30, seed=0):
 
 @pytest.fixture(scope="module")
 def models():
-    return {(E, R): _model(E, R) for E in (2, 3) for R in (1, 2)}
+    return {(E, R): _model(E, R) for E, R in ((1, 1), (2, 1), (2, 2), (3, 1), (3, 2))}
 
 
 def _inputs(seed):
@@ -81,7 +81,7 @@ def _cov_roundoff(model, m, S):
     return np.finfo(float).eps * np.max(terms.ravel() @ plan.scatter)
 
 
-@pytest.mark.parametrize("E,R", [(2, 1), (2, 2), (3, 1), (3, 2)])
+@pytest.mark.parametrize("E,R", [(1, 1), (2, 1), (2, 2), (3, 1), (3, 2)])
 def test_values_and_gradients_match_the_autograd_reference(models, E, R):
     model = models[(E, R)]
     rng = np.random.default_rng(E + 7 * R)

@@ -50,8 +50,7 @@ class Plan:
     """
 
     def __init__(self, X, beta, W, params):
-        from pilco_agent.models.convolution import (_component_maps, _components,
-                                                    cp_prior_cov)
+        from pilco_agent.models.convolution import _component_maps, _components, cp_prior_cov
         self.W = W
         params = {k: np.asarray(v, dtype=float) for k, v in params.items()}
         A, w, logdetA = _components(params)                            # [E,E,R,D], [E,E,R]

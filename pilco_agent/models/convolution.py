@@ -70,8 +70,8 @@ from threadpoolctl import threadpool_limits
 
 from pilco_agent._validation import as_float_array, check_mean_cov, check_training_data
 from pilco_agent.linalg import FactorizationError, cho_solve, robust_cholesky
-from pilco_agent.models.base import DynamicsModel
 from pilco_agent.models import _cp_vjp
+from pilco_agent.models.base import DynamicsModel
 
 __all__ = ["ConvolutionProcessModel", "cp_kernel", "cp_prior_cov", "cp_moments",
            "cp_moments_reference", "cp_hyper_penalty", "w_matrix",
