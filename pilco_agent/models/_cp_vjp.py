@@ -166,7 +166,7 @@ def backward(plan, cache, gM, gCov, gC):
     G = np.dot(gT2, plan.WrT).reshape(P, N, N)
     G *= Eq                                                            # d/d log Q
     gL = np.matmul(G, c["Rgt"])                                        # [P, N, D + 2]
-    gR = np.matmul(_t(G), c["Lft"])                                    # [P, N, D + 2]
+    gR = _t(np.matmul(_t(c["Lft"]), G))              # G^T Lft, [P, N, D + 2] (faster order)
     del G
     g_ea, g_eb = gL[..., D], gR[..., D + 1]                            # [P, N]
     g_logdetR = -0.5 * np.sum(g_ea, axis=1)                            # [P]
