@@ -32,6 +32,8 @@ from pilco_agent.harness.metrics import aggregate, fmt, interaction_ratio, learn
 MODEL_KINDS = {"gp": ["gp"], "pbp": ["pbp-diagonal", "pbp-full"], "pbp-full": ["pbp-full"],
                "pbp-diagonal": ["pbp-diagonal"], "cp": ["cp"]}
 SB3_NAMES = ("sac", "td3", "ppo")
+#: success rates below the GP's final one at which the interaction ratios are also given
+RATIO_RATES = (0.9, 0.5)
 
 #: thesis table 4.1 (x = angular-velocity component, y = angle component; see report)
 THESIS_TABLE_4_1 = {
@@ -218,8 +220,7 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
     t42 = _table_4_2(agg, exp, pilco_labels, sb3_labels, P)
     ratio_md = ""
     if "gp" in curves:
-        ratios = interaction_ratio(curves, "gp")
-        ratio_md = _ratio_table(ratios)
+        ratio_md = _ratio_md(curves)
     with open(path("table_4_2.md"), "w") as fh:
         fh.write(t42 + "\n\n" + ratio_md + "\n")
 
@@ -281,10 +282,19 @@ def _runs_cell(a) -> str:
     return f"{a['n_runs']}" + (f" ({a['n_errors']} ended by an error)" if a["n_errors"] else "")
 
 
-def _ratio_table(ratios) -> str:
-    rows = ["| agent | target success rate (GP's final) | interaction to reach it | ratio to GP "
+def _ratio_md(curves, reference="gp") -> str:
+    """The ratio table at the reference's final success rate and the lower ``RATIO_RATES``."""
+    final = curves[reference]["success_rate"][-1]
+    lower = [r for r in RATIO_RATES if r < final - 1e-9]
+    return _ratio_table(interaction_ratio(curves, reference),
+                        *(interaction_ratio(curves, reference, rate=r) for r in lower))
+
+
+def _ratio_table(*ratio_sets) -> str:
+    """One row per agent and target rate (:func:`interaction_ratio` results, one per rate)."""
+    rows = ["| agent | target success rate | interaction to reach it | ratio to GP "
             "| best success rate reached |", "|---|---|---|---|---|"]
-    for name, r in ratios.items():
+    for name, r in ((n, r) for ratios in ratio_sets for n, r in ratios.items()):
         if r["seconds"] is not None:
             reach, ratio = f"{r['seconds']:.1f} s", fmt(r["ratio"], ".1f")
         else:
@@ -343,8 +353,11 @@ def _report(t41, t42, ratio_md, files, exp, P, runs, missing=None) -> str:
         "'interaction to first success' column; the within-episode completion time is given too. "
         "Interaction is counted as for an SB3 evaluation: the steps the evaluated policy was "
         "learned from (for PILCO: every trial before the one that policy ran)."),
-        "", t42, "", ("Interaction needed to reach the GP agent's final success rate "
-        "(from the learning curves over seeds):"), "", ratio_md, "",
+        "", t42, "", ("Interaction needed to reach the GP agent's final success rate, and the lower rates "
+        "0.9 and 0.5 when the GP's final rate is above them (from the learning curves over "
+        "seeds: the mean over runs of each run's latest evaluation; an agent that never "
+        "reaches a rate gets a lower bound on its ratio, from the longest interaction it was "
+        "evaluated at):"), "", ratio_md, "",
         "## Figures", "",
         "log det Σ is the sum of the log latent predictive variances at a point input (exact "
         "for GP and PBP, whose outputs are independent given a point input; an upper bound for "
