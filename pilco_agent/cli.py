@@ -305,7 +305,7 @@ def _summary_markdown(runs) -> str:
     from pilco_agent.harness.metrics import aggregate, fmt
     agg = aggregate(runs)
     rows = [("| agent | runs | interaction (median) | success rate | completion time (median)"
-            " | interaction to first success (median [q25, q75]) | trials to first success "
+            " | interaction to first success (median [q25, q75]) | training episodes before the first success "
             "(median) | J (median [q25, q75]) | wall clock (median) |"),
             "|---|---|---|---|---|---|---|---|---|"]
     for name, a in agg.items():

@@ -84,6 +84,10 @@ def test_run_summary_aggregate_and_learning_curve_hand_computed():
     ]
     s0, s1 = run_summary(runs[0]), run_summary(runs[1])
     assert s0["first_success_seconds"] == 12.0 and s0["trials_to_first_success"] == 3
+    # a PILCO evaluation runs after the policy's own trial: that trial is not data it learned from
+    pilco = dict(runs[0], evaluations=[dict(ev, timesteps_with_trial=ev["timesteps"] + 40)
+                                       for ev in runs[0]["evaluations"]])
+    assert run_summary(pilco)["trials_to_first_success"] == 2
     assert s0["final_success"] is True and s0["final_J"] == 10.0
     assert s1["first_success_seconds"] == 4.0 and s1["final_success"] is False
     agg = aggregate(runs)

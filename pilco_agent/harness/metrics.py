@@ -9,8 +9,9 @@ mean ``J`` and the median completion time of the successful ones. An evaluation 
 success* when that fraction reaches ``threshold`` (0.5: most of the seeded episodes).
 
 Per run (:func:`run_summary`): the final evaluation's figures, the interaction seconds and the
-trials (training episodes, random ones included) to the first successful evaluation, and the
-wall clock.
+training episodes (random ones included) before the first successful evaluation, i.e. the
+episodes its policy was learned from, the convention of the interaction seconds, and the wall
+clock.
 
 Over seeds (:func:`aggregate`): success rate (mean over runs of the final evaluation's success
 fraction; a run that failed before any evaluation counts as 0), the number of runs that ended
@@ -65,6 +66,13 @@ def first_success(evaluations: list[dict], threshold: float = SUCCESS_THRESHOLD)
     return None
 
 
+def episodes_learned_from(ev: dict) -> int:
+    """Training episodes the evaluated policy was learned from. A PILCO evaluation (it has
+    ``timesteps_with_trial``) runs after the policy's own trial, which its ``trials`` count
+    includes; an SB3 evaluation's ``trials`` are the episodes finished before it."""
+    return int(ev["trials"]) - (1 if "timesteps_with_trial" in ev else 0)
+
+
 def run_summary(run: dict, threshold: float = SUCCESS_THRESHOLD) -> dict:
     """A run record (one JSON line of a sweep) -> its headline figures."""
     evs = run["evaluations"]
@@ -78,7 +86,7 @@ def run_summary(run: dict, threshold: float = SUCCESS_THRESHOLD) -> dict:
         "final_completion_time": None if final is None else final["completion_time"],
         "interaction_seconds": run["interaction_seconds"],
         "first_success_seconds": None if first is None else first["interaction_seconds"],
-        "trials_to_first_success": None if first is None else first["trials"],
+        "trials_to_first_success": None if first is None else episodes_learned_from(first),
         "wall_seconds": run["wall_seconds"],
     }
 

@@ -251,8 +251,8 @@ def _table_4_1(by_agent, labels, P) -> str:
 def _table_4_2(agg, exp, pilco_labels, sb3_labels, P) -> str:
     specs = {a.label: a for a in exp.agents}
     rows = [("| agent | interaction budget | runs | success rate | completion time in episode "
-            "(median) | interaction to first success (median [q25, q75]) | trials to first "
-            "success (median) | J (mean) | J (median [q25, q75]) | wall clock per run "
+            "(median) | interaction to first success (median [q25, q75]) | training episodes "
+            "before it (median) | J (mean) | J (median [q25, q75]) | wall clock per run "
             "(median) | thesis success / T / J |"),
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in pilco_labels + sb3_labels:
