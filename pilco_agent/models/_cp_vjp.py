@@ -36,6 +36,8 @@ import autograd.numpy as anp
 import numpy as np
 from autograd.extend import defvjp_argnums, primitive
 
+from pilco_agent.moments import _is_boxed
+
 #: the forward keeps ``exp(log Q)`` ``[P, N, N]`` for the backward pass up to this many
 #: entries (128 MB); above it the backward recomputes it (one batched product and an ``exp``)
 KEEP_Q_MAX_ENTRIES = 2 ** 24
@@ -255,21 +257,17 @@ def _moments_vjp(argnums, ans, args, kwargs):
 defvjp_argnums(_moments_flat, _moments_vjp)
 
 
-def _boxed(x):
-    return type(x).__module__.startswith("autograd")
-
-
 def moments(plan, m, S):
     """``(M [E], Cov [E, E], C [D, E])`` of :func:`cp_moments` for validated ``m [D]``,
     ``S [D, D]``: plain numpy when neither is traced, otherwise one autograd primitive with
     the hand-written VJP (with respect to ``m`` and ``S``)."""
-    if not (_boxed(m) or _boxed(S)):
+    if not _is_boxed(m, S):
         M, Cov, C, _ = forward(plan, np.asarray(m, float), np.asarray(S, float))
         return M, Cov, C
     E, D = plan.E, plan.D
-    if not _boxed(m):
+    if not _is_boxed(m):
         m = np.asarray(m, float)
-    if not _boxed(S):
+    if not _is_boxed(S):
         S = np.asarray(S, float)
     flat = _moments_flat(m, S, plan)
     return (flat[:E], anp.reshape(flat[E:E + E * E], (E, E)),

@@ -31,6 +31,8 @@ import numpy as np
 import scipy.special as sps
 from autograd.extend import defvjp_argnums, primitive
 
+from pilco_agent.moments import _is_boxed
+
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _TINY = 1e-300
 
@@ -439,14 +441,13 @@ def moments(plan, m, S):
     """``(M [E], S_out [E, E], C [D, E])`` of :meth:`PBPModel.predict_moments` for validated
     ``m [D]``, ``S [D, D]``: plain numpy when neither is traced, otherwise one autograd
     primitive with the hand-written VJP."""
-    boxed = type(m).__module__.startswith("autograd") or type(S).__module__.startswith("autograd")
-    if not boxed:
+    if not _is_boxed(m, S):
         M, So, C, _ = forward(plan, np.asarray(m, float), np.asarray(S, float))
         return M, So, C
     E, D = plan.E, plan.D
-    if not type(m).__module__.startswith("autograd"):
+    if not _is_boxed(m):
         m = np.asarray(m, float)
-    if not type(S).__module__.startswith("autograd"):
+    if not _is_boxed(S):
         S = np.asarray(S, float)
     flat = _moments_flat(m, S, plan)
     return (flat[:E], anp.reshape(flat[E:E + E * E], (E, E)),
