@@ -36,6 +36,7 @@ from threadpoolctl import threadpool_limits
 
 import pilco_agent  # noqa: F401  (registers the environments)
 from pilco_agent import PilcoAgent
+from pilco_agent.models.base import ReferenceMoments
 from pilco_agent.models.convolution import ConvolutionProcessModel, cp_moments_reference
 from pilco_agent.models.gp import GPModel
 from pilco_agent.propagation import expected_return
@@ -44,17 +45,18 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_rollout import count_nodes, median_time
 
 
-class ReferenceCP:
-    """A fitted ConvolutionProcessModel seen through its ``autograd.numpy`` statements."""
+class ReferenceCP(ReferenceMoments):
+    """A fitted ConvolutionProcessModel seen through its ``autograd.numpy`` statements;
+    ``full=True``: those of every ordered pair of components (no symmetry shortcut)."""
 
     def __init__(self, model, full=False):
-        self.model, self.full = model, full
-        self.input_dim, self.output_dim = model.input_dim, model.output_dim
+        super().__init__(model)
+        self.full = full
 
     def predict_moments(self, m, S):
         if not self.full:
-            return self.model._predict_moments_reference(m, S)
-        c = self.model                        # every ordered pair of components
+            return super().predict_moments(m, S)
+        c = self.model
         return cp_moments_reference(m, S, c._X, c._beta, c._W, c._params)
 
 

@@ -33,23 +33,13 @@ from threadpoolctl import threadpool_limits
 
 import pilco_agent  # noqa: F401  (registers the environments)
 from pilco_agent import PilcoAgent
+from pilco_agent.models.base import ReferenceMoments
 from pilco_agent.models.gp import GPModel
 from pilco_agent.models.pbp import PBPModel
 from pilco_agent.propagation import expected_return
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_rollout import count_nodes, median_time
-
-
-class ReferencePBP:
-    """A fitted PBPModel seen through its plain autograd statements."""
-
-    def __init__(self, model):
-        self.model = model
-        self.input_dim, self.output_dim = model.input_dim, model.output_dim
-
-    def predict_moments(self, m, S):
-        return self.model._predict_moments_reference(m, S)
 
 
 def setting(N, epochs, seed=0):
@@ -88,7 +78,7 @@ def main():
     with threadpool_limits(limits=1, user_api="blas"):
         for prop in ("full", "diagonal"):
             pbp.propagation = prop
-            models = {"fast": pbp, "reference": ReferencePBP(pbp)}
+            models = {"fast": pbp, "reference": ReferenceMoments(pbp)}
             vgs = {k: vg_of(mod) for k, mod in models.items()}
             (J, g), (J_ref, g_ref) = vgs["fast"](p), vgs["reference"](p)
             assert abs(J - J_ref) <= 1e-10 * abs(J_ref), (prop, J, J_ref)

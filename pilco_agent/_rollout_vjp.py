@@ -29,15 +29,14 @@ from __future__ import annotations
 import autograd.numpy as anp
 import numpy as np
 from autograd.core import VJPNode, add_outgrads
-from autograd.extend import defvjp_argnums, primitive
 from autograd.tracer import getval, isbox, new_box, toposort, trace_stack
 
+from pilco_agent._fused import fused_primitive, is_traced
 from pilco_agent._validation import psd_within_roundoff
 from pilco_agent.costs.base import Cost, objective
 from pilco_agent.moments import (
     _af_backward,
     _af_forward,
-    _is_boxed,
     _squash_backward,
     _squash_forward,
     angle_features_reference,
@@ -398,42 +397,22 @@ class _Engine:
 # ---------------------------------------------------------------------------------------------
 # the two primitives
 # ---------------------------------------------------------------------------------------------
-_PENDING: dict = {}
-
-
-def _zeros_like(x):
-    return np.zeros(np.shape(x))
-
-
-@primitive
-def _step_flat(ctx, m, S, mz, Sz, *leaves):
-    """``[m', vec S', mu_u, vec S_u]`` (traced calls only; the cache is handed to the VJP)."""
+def _step_kernel(ctx, m, S, mz, Sz, *leaves, keep):
     engine, rebuild = ctx
-    out, cache = engine.step_forward(m, S, mz, Sz, list(leaves), rebuild, keep=True)
-    flat = np.concatenate([out[0], out[1].ravel(), out[2], out[3].ravel()])
-    _PENDING[id(flat)] = cache
-    return flat
+    return engine.step_forward(m, S, mz, Sz, list(leaves), rebuild, keep=keep)
 
 
-def _step_flat_vjp(argnums, ans, args, kwargs):
-    (engine, rebuild), m, S, mz, Sz = args[:5]
-    cache = _PENDING.pop(id(ans), None)
-    if cache is None:
-        cache = engine.step_forward(m, S, mz, Sz, list(args[5:]), rebuild, keep=True)[1]
-    D, U = engine.D, engine.U
-
-    def vjp(g):
-        o = [D, D + D * D, D + D * D + U]
-        gm1, gS1 = g[:o[0]], g[o[0]:o[1]].reshape(D, D)
-        gmu, gSu = g[o[1]:o[2]], g[o[2]:].reshape(U, U)
-        gm, gS, gmz, gSz, gl = engine.step_backward(cache, gm1, gS1, gmu, gSu)
-        full = [None, gm, gS, gmz, gSz] + list(gl)
-        return tuple(_zeros_like(args[i]) if full[i] is None else full[i] for i in argnums)
-
-    return vjp
+def _step_reverse(cache, args, argnums, g):
+    gm, gS, gmz, gSz, g_leaves = args[0][0].step_backward(cache, *g)
+    return [None, gm, gS, gmz, gSz, *g_leaves]
 
 
-defvjp_argnums(_step_flat, _step_flat_vjp)
+def _step_shapes(ctx, *arrays):
+    D, U = ctx[0].D, ctx[0].U
+    return (D,), (D, D), (U,), (U, U)
+
+
+_step = fused_primitive(_step_kernel, _step_reverse, _step_shapes)
 
 
 def propagate_step(model, policy, layout, m, S, mz, Sz, prepared):
@@ -445,41 +424,23 @@ def propagate_step(model, policy, layout, m, S, mz, Sz, prepared):
         return None
     leaves, rebuild = flat
     engine = _Engine(model, policy, layout)
-    if not _is_boxed(m, S, mz, Sz, *leaves):
-        out, _ = engine.step_forward(*(np.asarray(x, float) for x in (m, S, mz, Sz)), leaves,
-                                     rebuild, keep=False)
-        return out
-    D, U = engine.D, engine.U
-    out = _step_flat((engine, rebuild), m, S, mz, Sz, *leaves)
-    o = [D, D + D * D, D + D * D + U]
-    return (out[:o[0]], anp.reshape(out[o[0]:o[1]], (D, D)), out[o[1]:o[2]],
-            anp.reshape(out[o[2]:], (U, U)))
+    if not is_traced(m, S, mz, Sz, *leaves):
+        m, S, mz, Sz = (np.asarray(x, float) for x in (m, S, mz, Sz))
+    return _step((engine, rebuild), m, S, mz, Sz, *leaves)
 
 
-@primitive
-def _return_value(ctx, m0, S0, *leaves):
-    """The discounted objective from one start (traced calls only)."""
+def _return_kernel(ctx, m0, S0, *leaves, keep):
     engine, rebuild, horizon = ctx
-    total, cache = engine.return_forward(m0, S0, list(leaves), rebuild, horizon, keep=True)
-    _PENDING[id(total)] = cache
-    return total
+    total, cache = engine.return_forward(m0, S0, list(leaves), rebuild, horizon, keep=keep)
+    return (total,), cache
 
 
-def _return_value_vjp(argnums, ans, args, kwargs):
-    (engine, rebuild, horizon), m0, S0 = args[:3]
-    cache = _PENDING.pop(id(ans), None)
-    if cache is None:
-        cache = engine.return_forward(m0, S0, list(args[3:]), rebuild, horizon, keep=True)[1]
-
-    def vjp(g):
-        gm0, gS0, gl = engine.return_backward(cache, g)
-        full = [None, gm0, gS0] + list(gl)
-        return tuple(_zeros_like(args[i]) if full[i] is None else full[i] for i in argnums)
-
-    return vjp
+def _return_reverse(cache, args, argnums, g):
+    gm0, gS0, g_leaves = args[0][0].return_backward(cache, g[0])
+    return [None, gm0, gS0, *g_leaves]
 
 
-defvjp_argnums(_return_value, _return_value_vjp)
+_return = fused_primitive(_return_kernel, _return_reverse, lambda ctx, *arrays: ((),))
 
 
 def expected_return_start(model, policy, cost, m0, S0, horizon, layout, prepared,
@@ -492,10 +453,9 @@ def expected_return_start(model, policy, cost, m0, S0, horizon, layout, prepared
         return None
     leaves, rebuild = flat
     engine = _Engine(model, policy, layout, cost, exploration, discount)
-    if not _is_boxed(m0, S0, *leaves):
-        return engine.return_forward(np.asarray(m0, float), np.asarray(S0, float), leaves,
-                                     rebuild, horizon, keep=False)[0]
-    return _return_value((engine, rebuild, int(horizon)), m0, S0, *leaves)
+    if not is_traced(m0, S0, *leaves):
+        m0, S0 = np.asarray(m0, float), np.asarray(S0, float)
+    return _return((engine, rebuild, int(horizon)), m0, S0, *leaves)[0]
 
 
 # ---------------------------------------------------------------------------------------------

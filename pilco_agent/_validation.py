@@ -10,6 +10,8 @@ import numbers
 
 import numpy as np
 
+from pilco_agent._fused import is_traced
+
 
 def as_float_array(value, name: str, ndim: int | None = None, shape: tuple | None = None,
                    allow_nonfinite: bool = False) -> np.ndarray:
@@ -76,7 +78,7 @@ def check_mean_cov(m, S, dim: int | None = None, name: str = "input"):
     Returns float64 copies. Autograd boxes are passed through unchanged (only checked by shape),
     so the check can sit inside differentiated code.
     """
-    if _is_boxed(m) or _is_boxed(S):
+    if is_traced(m, S):
         ms, Ss = np.shape(m), np.shape(S)
         if len(ms) != 1 or Ss != (ms[0], ms[0]) or (dim is not None and ms[0] != dim):
             raise ValueError(f"{name} mean/covariance must have shapes [D], [D, D] with D={dim}, "
@@ -123,8 +125,3 @@ def check_training_data(X, Y, input_dim: int | None = None, output_dim: int | No
     if output_dim is not None and Y.shape[1] != output_dim:
         raise ValueError(f"Y must have {output_dim} columns, got {Y.shape[1]}")
     return X, Y
-
-
-def _is_boxed(x) -> bool:
-    """True for autograd's traced values (ArrayBox), which must not be converted."""
-    return type(x).__module__.startswith("autograd")

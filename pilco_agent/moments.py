@@ -25,12 +25,9 @@ from __future__ import annotations
 
 import autograd.numpy as anp
 import numpy as np
-from autograd.extend import defvjp, defvjp_argnums, primitive
+from autograd.extend import defvjp_argnums, primitive
 
-
-def _is_boxed(*values) -> bool:
-    """True if any value is an autograd box (traced)."""
-    return any(type(v).__module__.startswith("autograd") for v in values)
+from pilco_agent._fused import fused_primitive, is_traced
 
 
 # ---------------------------------------------------------------------------------------------
@@ -85,46 +82,17 @@ def _trig_covariances(terms):
     return Css, Ccc, Csc
 
 
-@primitive
-def _trig_flat(m, S):
-    """``[Es, Ec, vec Css, vec Ccc, vec Csc]`` for ``a ~ N(m [K], S [K, K])`` (see below)."""
+def _trig_kernel(m, S, keep):
     terms = _trig_terms(m, S)
-    Css, Ccc, Csc = _trig_covariances(terms)
-    return np.concatenate([terms[4], terms[5], Css.ravel(), Ccc.ravel(), Csc.ravel()])
+    return (terms[4], terms[5], *_trig_covariances(terms)), terms
 
 
-def _trig_flat_vjp(ans, m, S):
-    """Hand-written reverse mode of :func:`_trig_flat`."""
-    K = m.shape[0]
-    terms = _trig_terms(m, S)
-
-    def vjp_parts(g):
-        return _trig_backward(terms, g[:K], g[K:2 * K],
-                              g[2 * K:2 * K + K * K].reshape(K, K),
-                              g[2 * K + K * K:2 * K + 2 * K * K].reshape(K, K),
-                              g[2 * K + 2 * K * K:].reshape(K, K))
-
-    return vjp_parts
-
-
-defvjp(_trig_flat, lambda ans, m, S: (lambda g: _trig_flat_vjp(ans, m, S)(g)[0]),
-       lambda ans, m, S: (lambda g: _trig_flat_vjp(ans, m, S)(g)[1]))
-
-
-def _trig_second_moments(m, S):
-    """For ``a ~ N(m [K], S [K, K])``: means of ``sin a``, ``cos a`` and the covariances.
-
-    Returns ``(Es [K], Ec [K], Css [K, K], Ccc [K, K], Csc [K, K])`` with
-    ``Csc[i, j] = Cov[sin a_i, cos a_j]``. One autograd primitive with a hand-written
-    vector-Jacobian product.
-    """
-    K = anp.shape(m)[0]
-    flat = _trig_flat(m, S)
-    Es, Ec = flat[:K], flat[K:2 * K]
-    Css = anp.reshape(flat[2 * K:2 * K + K * K], (K, K))
-    Ccc = anp.reshape(flat[2 * K + K * K:2 * K + 2 * K * K], (K, K))
-    Csc = anp.reshape(flat[2 * K + 2 * K * K:], (K, K))
-    return Es, Ec, Css, Ccc, Csc
+#: For ``a ~ N(m [K], S [K, K])``: means of ``sin a``, ``cos a`` and the covariances
+#: ``(Es [K], Ec [K], Css [K, K], Ccc [K, K], Csc [K, K])`` with ``Csc[i, j] = Cov[sin a_i,
+#: cos a_j]``. One autograd primitive with a hand-written vector-Jacobian product.
+_trig_second_moments = fused_primitive(
+    _trig_kernel, lambda terms, args, argnums, g: _trig_backward(terms, *g),
+    lambda m, S: ((np.shape(m)[0],),) * 2 + ((np.shape(m)[0],) * 2,) * 3)
 
 
 def _trig_second_moments_reference(m, S):
@@ -197,35 +165,20 @@ def _af_backward(cache, gmz, gSz, gCxz=None):
     return gm, gS
 
 
-_PENDING: dict = {}
+def _three_and_cache(result):
+    """``(o1, o2, o3, cache) -> ((o1, o2, o3), cache)``: a kernel's result as
+    :func:`~pilco_agent._fused.fused_primitive` takes it."""
+    return result[:3], result[3]
 
 
-@primitive
-def _af_flat(m, S, A):
-    """``[mz, vec Sz, vec Cxz]`` (only called on traced inputs; keeps its cache)."""
-    mz, Sz, Cxz, cache = _af_forward(m, S, A)
-    flat = np.concatenate([mz, Sz.ravel(), Cxz.ravel()])
-    _PENDING[id(flat)] = cache
-    return flat
+def _af_shapes(m, S, A):
+    D, F = np.shape(m)[0], np.shape(m)[0] + 2 * len(A)
+    return (F,), (F, F), (D, F)
 
 
-def _af_flat_vjp(argnums, ans, args, kwargs):
-    m, S, A = args
-    cache = _PENDING.pop(id(ans), None)
-    if cache is None:
-        cache = _af_forward(m, S, A)[3]
-    D = m.shape[0]
-    F = D + 2 * len(A)
-
-    def vjp(g):
-        gm, gS = _af_backward(cache, g[:F], g[F:F + F * F].reshape(F, F),
-                              g[F + F * F:].reshape(D, F))
-        return tuple({0: gm, 1: gS}[i] for i in argnums)
-
-    return vjp
-
-
-defvjp_argnums(_af_flat, _af_flat_vjp)
+_angle_features = fused_primitive(
+    lambda m, S, A, keep: _three_and_cache(_af_forward(m, S, A)),
+    lambda cache, args, argnums, g: _af_backward(cache, *g), _af_shapes)
 
 
 def angle_features(m, S, angle_dims):
@@ -238,13 +191,9 @@ def angle_features(m, S, angle_dims):
     A = [int(a) for a in angle_dims]
     if not A:
         return m, S, S
-    if not _is_boxed(m, S):
-        return _af_forward(np.asarray(m, float), np.asarray(S, float), A)[:3]
-    D = anp.shape(m)[0]
-    F = D + 2 * len(A)
-    flat = _af_flat(m, S, A)
-    return (flat[:F], anp.reshape(flat[F:F + F * F], (F, F)),
-            anp.reshape(flat[F + F * F:], (D, F)))
+    if not is_traced(m, S):
+        m, S = np.asarray(m, float), np.asarray(S, float)
+    return _angle_features(m, S, A)
 
 
 def angle_features_reference(m, S, angle_dims):
@@ -307,31 +256,11 @@ def _squash_backward(cache, gM, gV, gC):
     return gmu, gS, gC * gain[None, :]
 
 
-@primitive
-def _squash_flat(mu, S, C_in, u_max):
-    """``[M, vec V, vec Cov[x, u]]`` (traced calls only; keeps its cache)."""
-    M, V, C, cache = _squash_forward(mu, S, C_in, u_max)
-    flat = np.concatenate([M, V.ravel(), C.ravel()])
-    _PENDING[id(flat)] = cache
-    return flat
-
-
-def _squash_flat_vjp(argnums, ans, args, kwargs):
-    mu, S, C_in, u_max = args
-    cache = _PENDING.pop(id(ans), None)
-    if cache is None:
-        cache = _squash_forward(mu, S, C_in, u_max)[3]
-    U, P = mu.shape[0], C_in.shape[0]
-
-    def vjp(g):
-        grads = _squash_backward(cache, g[:U], g[U:U + U * U].reshape(U, U),
-                                 g[U + U * U:].reshape(P, U))
-        return tuple(grads[i] for i in argnums)
-
-    return vjp
-
-
-defvjp_argnums(_squash_flat, _squash_flat_vjp)
+_squash_moments = fused_primitive(
+    lambda mu, S, C_in, u_max, keep: _three_and_cache(_squash_forward(mu, S, C_in, u_max)),
+    lambda cache, args, argnums, g: _squash_backward(cache, *g),
+    lambda mu, S, C_in, u_max: ((np.shape(mu)[0],), (np.shape(mu)[0],) * 2,
+                                (np.shape(C_in)[0], np.shape(mu)[0])))
 
 
 def squash_moments(mu, S, C_in, u_max):
@@ -340,13 +269,9 @@ def squash_moments(mu, S, C_in, u_max):
     (``u_max [U]`` a constant)."""
     U = anp.shape(mu)[0]
     u_max = np.asarray(u_max, float) * np.ones(U)
-    if not _is_boxed(mu, S, C_in):
-        return _squash_forward(np.asarray(mu, float), np.asarray(S, float),
-                               np.asarray(C_in, float), u_max)[:3]
-    P = anp.shape(C_in)[0]
-    flat = _squash_flat(mu, S, C_in, u_max)
-    return (flat[:U], anp.reshape(flat[U:U + U * U], (U, U)),
-            anp.reshape(flat[U + U * U:], (P, U)))
+    if not is_traced(mu, S, C_in):
+        mu, S, C_in = (np.asarray(x, float) for x in (mu, S, C_in))
+    return _squash_moments(mu, S, C_in, u_max)
 
 
 def squash_sin(mu, S, u_max):
@@ -356,7 +281,7 @@ def squash_sin(mu, S, u_max):
     ``[-u_max, u_max]``. For any ``x`` jointly Gaussian with ``a``,
     ``Cov[x, u] = Cov[x, a] * sin_gain(mu, S, u_max)`` (column-wise), see :func:`sin_gain`.
     """
-    if _is_boxed(u_max):
+    if is_traced(u_max):
         return squash_sin_reference(mu, S, u_max)
     return squash_moments(mu, S, S, u_max)
 
@@ -392,10 +317,10 @@ defvjp_argnums(_sin_gain, _sin_gain_vjp)
 
 def sin_gain(mu, S, u_max):
     """``E[d u_j / d a_j] = u_max_j exp(-S_jj / 2) cos(mu_j)`` [U] (Stein's lemma factor)."""
-    if _is_boxed(u_max):
+    if is_traced(u_max):
         return sin_gain_reference(mu, S, u_max)
     u_max = np.asarray(u_max, float) * np.ones(anp.shape(mu)[0])
-    if not _is_boxed(mu, S):
+    if not is_traced(mu, S):
         return _sin_gain.fun(np.asarray(mu, float), np.asarray(S, float), u_max)
     return _sin_gain(mu, S, u_max)
 

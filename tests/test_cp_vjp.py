@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from pilco_agent.models import _cp_vjp
+from pilco_agent.models.base import ReferenceMoments
 from pilco_agent.models.convolution import ConvolutionProcessModel, cp_moments
 from tests.mc import random_cov
 
@@ -167,8 +168,8 @@ def test_one_traced_argument_and_recomputed_q(models, monkeypatch):
     again = autograd.grad(f_new, (0, 1))(m, S)
     for a, b in zip(again, kept):
         np.testing.assert_array_equal(a, b)
-    flat = _cp_vjp._moments_flat(m, S, plan)           # plain call: nothing pending
-    vjp = _cp_vjp._moments_vjp((0, 1), flat.copy(), (m, S, plan), {})
+    flat = _cp_vjp._moments.flat(m, S, plan)           # plain call: nothing pending
+    vjp = _cp_vjp._moments.vjp_maker((0, 1), flat.copy(), (m, S, plan), {})
     E = 3
     g = np.concatenate([cot[0], cot[1].ravel(), cot[2].ravel()])
     gm, gS = vjp(g)
@@ -197,17 +198,6 @@ def test_plan_follows_reconditioning_and_saved_models(models):
         model.predict_moments(np.full(D, np.nan), S)
 
 
-class _Reference:
-    """A ConvolutionProcessModel seen through its reference autograd statements."""
-
-    def __init__(self, model):
-        self.model = model
-        self.input_dim, self.output_dim = model.input_dim, model.output_dim
-
-    def predict_moments(self, m, S):
-        return self.model._predict_moments_reference(m, S)
-
-
 def test_rollout_value_and_policy_gradient_match_the_reference():
     """A 15-step pendulum return and its gradient in the policy parameters with a fitted CP,
     fast model vs the reference statements."""
@@ -227,7 +217,7 @@ def test_rollout_value_and_policy_gradient_match_the_reference():
     vals = [autograd.value_and_grad(
         lambda x, mod=mod: expected_return(x, mod, agent.policy, agent.cost, m0, S0, 15,
                                            agent.layout))(p)
-        for mod in (model, _Reference(model))]
+        for mod in (model, ReferenceMoments(model))]
     (J, g), (J_ref, g_ref) = vals
     assert J == pytest.approx(J_ref, rel=1e-10)
     assert np.linalg.norm(g_ref) > 0

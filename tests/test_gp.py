@@ -461,10 +461,9 @@ def test_traced_calls_do_not_leak_forward_caches():
     rng = np.random.default_rng(19)
     X, Y, ell, sf2, sn2 = make_problem(rng, N=10)
     model = GPModel.from_hyperparameters(X, Y, ell, sf2, sn2)
-    before = len(gp_module._PENDING_CACHE)
     f = lambda mm: anp.sum(model.predict_moments(mm, 0.1 * np.eye(3))[1])
     for _ in range(3):
         autograd.grad(f)(np.zeros(3))
         autograd.value_and_grad(f)(np.ones(3))
     model.predict_moments(np.zeros(3), np.eye(3))
-    assert len(gp_module._PENDING_CACHE) == before
+    assert getattr(gp_module._se_moments.slot, "pending", None) is None

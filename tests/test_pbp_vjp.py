@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from pilco_agent.models import _pbp_vjp
+from pilco_agent.models.base import ReferenceMoments
 from pilco_agent.models.pbp import PBPModel
 
 CASES = [  # (propagation, cross_cov, cov_order)
@@ -169,17 +170,6 @@ def test_settings_changed_after_fit_and_saved_models_follow(models):
                 np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.max(np.abs(b)))
 
 
-class _Reference:
-    """A PBPModel seen through its reference autograd statements."""
-
-    def __init__(self, model):
-        self.model = model
-        self.input_dim, self.output_dim = model.input_dim, model.output_dim
-
-    def predict_moments(self, m, S):
-        return self.model._predict_moments_reference(m, S)
-
-
 def test_rollout_value_and_policy_gradient_match_the_reference():
     """A 10-step pendulum return and its gradient in the policy parameters, fast model vs the
     reference statements, for both propagations."""
@@ -199,7 +189,7 @@ def test_rollout_value_and_policy_gradient_match_the_reference():
     for prop in ("full", "diagonal"):
         model.propagation = prop
         vals = []
-        for mod in (model, _Reference(model)):
+        for mod in (model, ReferenceMoments(model)):
             vals.append(autograd.value_and_grad(
                 lambda x, mod=mod: expected_return(x, mod, agent.policy, agent.cost, m0, S0, 10,
                                                    agent.layout))(p))

@@ -83,11 +83,6 @@ def objective(expected_cost, variance, exploration: float = 0.0):
     return expected_cost + exploration * anp.sqrt(anp.maximum(variance, 1e-16))
 
 
-def _is_boxed(*values) -> bool:
-    """True if any value is an autograd box (traced)."""
-    return any(type(v).__module__.startswith("autograd") for v in values)
-
-
 def _check_weights(weights, feature_dim, name):
     W = as_float_array(weights, name, ndim=2)
     if W.shape[1] != feature_dim:

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import autograd.numpy as anp
 import numpy as np
-from autograd.extend import defvjp_argnums, primitive
 
-from pilco_agent.costs.base import Cost, _check_weights, _is_boxed
+from pilco_agent._fused import fused_primitive, is_traced
+from pilco_agent.costs.base import Cost, _check_weights
 
 
 def quadratic_forward(mz, Sz, target, W):
@@ -34,23 +34,14 @@ def quadratic_backward(cache, g_mean, g_var):
     return g_r, g_S
 
 
-@primitive
-def _quadratic_flat(mz, Sz, target, W):
-    mean, var, _ = quadratic_forward(mz, Sz, target, W)
-    return np.array([mean, var])
+def _quadratic_kernel(mz, Sz, target, W, keep):
+    mean, var, cache = quadratic_forward(mz, Sz, target, W)
+    return (mean, var), cache
 
 
-def _quadratic_flat_vjp(argnums, ans, args, kwargs):
-    cache = quadratic_forward(*args)[2]
-
-    def vjp(g):
-        grads = quadratic_backward(cache, g[0], g[1])
-        return tuple(grads[i] for i in argnums)
-
-    return vjp
-
-
-defvjp_argnums(_quadratic_flat, _quadratic_flat_vjp)
+_quadratic_moments = fused_primitive(
+    _quadratic_kernel, lambda cache, args, argnums, g: quadratic_backward(cache, *g),
+    lambda mz, Sz, target, W: ((), ()))
 
 
 def quadratic_moments_reference(mz, Sz, target, W):
@@ -80,12 +71,9 @@ class QuadraticCost(Cost):
         self.W = 0.5 * (W + W.T)
 
     def feature_moments(self, mz, Sz):
-        if not _is_boxed(mz, Sz):
-            mean, var, _ = quadratic_forward(np.asarray(mz, float), np.asarray(Sz, float),
-                                             self.target_features, self.W)
-            return mean, var
-        out = _quadratic_flat(mz, Sz, self.target_features, self.W)
-        return out[0], out[1]
+        if not is_traced(mz, Sz):
+            mz, Sz = np.asarray(mz, float), np.asarray(Sz, float)
+        return _quadratic_moments(mz, Sz, self.target_features, self.W)
 
     def _feature_moments_kernel(self):
         if type(self).feature_moments is not QuadraticCost.feature_moments:

@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import autograd.numpy as anp
 import numpy as np
-from autograd.extend import defvjp_argnums, primitive
 
-from pilco_agent.costs.base import Cost, _check_weights, _is_boxed
+from pilco_agent._fused import fused_primitive, is_traced
+from pilco_agent.costs.base import Cost, _check_weights
 
 
 def _similarity_forward(r, Sz, W, scale):
@@ -65,23 +65,14 @@ def saturating_backward(cache, g_mean, g_var):
     return gr1 + gr2, gS1 + gS2
 
 
-@primitive
-def _saturating_flat(mz, Sz, target, W):
-    mean, var, _ = saturating_forward(mz, Sz, target, W)
-    return np.array([mean, var])
+def _saturating_kernel(mz, Sz, target, W, keep):
+    mean, var, cache = saturating_forward(mz, Sz, target, W)
+    return (mean, var), cache
 
 
-def _saturating_flat_vjp(argnums, ans, args, kwargs):
-    cache = saturating_forward(*args)[2]
-
-    def vjp(g):
-        grads = saturating_backward(cache, g[0], g[1])
-        return tuple(grads[i] for i in argnums)
-
-    return vjp
-
-
-defvjp_argnums(_saturating_flat, _saturating_flat_vjp)
+_saturating_moments = fused_primitive(
+    _saturating_kernel, lambda cache, args, argnums, g: saturating_backward(cache, *g),
+    lambda mz, Sz, target, W: ((), ()))
 
 
 def saturating_moments_reference(mz, Sz, target, W):
@@ -113,12 +104,9 @@ class SaturatingCost(Cost):
         self.W = self.weights.T @ self.weights / self.width ** 2
 
     def feature_moments(self, mz, Sz):
-        if not _is_boxed(mz, Sz):
-            mean, var, _ = saturating_forward(np.asarray(mz, float), np.asarray(Sz, float),
-                                              self.target_features, self.W)
-            return mean, var
-        out = _saturating_flat(mz, Sz, self.target_features, self.W)
-        return out[0], out[1]
+        if not is_traced(mz, Sz):
+            mz, Sz = np.asarray(mz, float), np.asarray(Sz, float)
+        return _saturating_moments(mz, Sz, self.target_features, self.W)
 
     def _feature_moments_kernel(self):
         if type(self).feature_moments is not SaturatingCost.feature_moments:

@@ -32,11 +32,9 @@ reference to round-off (the summation order of the exponent differs).
 """
 from __future__ import annotations
 
-import autograd.numpy as anp
 import numpy as np
-from autograd.extend import defvjp_argnums, primitive
 
-from pilco_agent.moments import _is_boxed
+from pilco_agent._fused import fused_primitive, is_traced
 
 #: the forward keeps ``exp(log Q)`` ``[P, N, N]`` for the backward pass up to this many
 #: entries (128 MB); above it the backward recomputes it (one batched product and an ``exp``)
@@ -222,53 +220,20 @@ def backward(plan, cache, gM, gCov, gC):
     return -np.sum(g_eta, axis=0), gS
 
 
-# The forward cache handed from the primitive to its VJP maker: autograd calls the maker right
-# after the forward pass with the very output object, so one slot (keyed by the output's id)
-# suffices; a mismatch (never expected) recomputes the forward pass.
-_PENDING = [None, None]
+def _kernel(m, S, plan, keep):
+    M, Cov, C, cache = forward(plan, m, S, keep=keep)
+    return (M, Cov, C), cache
 
 
-@primitive
-def _moments_flat(m, S, plan):
-    """``[M, Cov.ravel(), C.ravel()]`` as one flat array (one graph node for all outputs)."""
-    M, Cov, C, cache = forward(plan, m, S, keep=True)
-    flat = np.concatenate([M, Cov.ravel(), C.ravel()])
-    _PENDING[0], _PENDING[1] = id(flat), cache
-    return flat
-
-
-def _moments_vjp(argnums, ans, args, kwargs):
-    m, S, plan = args
-    if _PENDING[0] == id(ans):
-        cache = _PENDING[1]
-    else:                                                        # not from our forward: redo it
-        cache = forward(plan, m, S, keep=True)[3]
-    _PENDING[0] = _PENDING[1] = None
-    E, D = plan.E, plan.D
-
-    def vjp(g):
-        gm, gS = backward(plan, cache, g[:E], g[E:E + E * E].reshape(E, E),
-                          g[E + E * E:].reshape(D, E))
-        return tuple((gm, gS)[i] for i in argnums)
-
-    return vjp
-
-
-defvjp_argnums(_moments_flat, _moments_vjp)
+_moments = fused_primitive(
+    _kernel, lambda cache, args, argnums, g: backward(args[2], cache, *g),
+    lambda m, S, plan: ((plan.E,), (plan.E, plan.E), (plan.D, plan.E)))
 
 
 def moments(plan, m, S):
     """``(M [E], Cov [E, E], C [D, E])`` of :func:`cp_moments` for validated ``m [D]``,
     ``S [D, D]``: plain numpy when neither is traced, otherwise one autograd primitive with
     the hand-written VJP (with respect to ``m`` and ``S``)."""
-    if not _is_boxed(m, S):
-        M, Cov, C, _ = forward(plan, np.asarray(m, float), np.asarray(S, float))
-        return M, Cov, C
-    E, D = plan.E, plan.D
-    if not _is_boxed(m):
-        m = np.asarray(m, float)
-    if not _is_boxed(S):
-        S = np.asarray(S, float)
-    flat = _moments_flat(m, S, plan)
-    return (flat[:E], anp.reshape(flat[E:E + E * E], (E, E)),
-            anp.reshape(flat[E + E * E:], (D, E)))
+    m = m if is_traced(m) else np.asarray(m, float)
+    S = S if is_traced(S) else np.asarray(S, float)
+    return _moments(m, S, plan)

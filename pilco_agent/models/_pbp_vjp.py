@@ -26,12 +26,10 @@ from __future__ import annotations
 
 import math
 
-import autograd.numpy as anp
 import numpy as np
 import scipy.special as sps
-from autograd.extend import defvjp_argnums, primitive
 
-from pilco_agent.moments import _is_boxed
+from pilco_agent._fused import fused_primitive, is_traced
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _TINY = 1e-300
@@ -405,50 +403,20 @@ def backward(plan, cache, gM, gS, gC):
     return gmn / plan.xs, gSn / plan.xs2
 
 
-# Forward caches handed from the primitive to its VJP maker (autograd calls the maker right
-# after the forward pass with the very output object), keyed by the output's id.
-_PENDING_CACHE: dict = {}
+def _kernel(m, S, plan, keep):
+    M, So, C, cache = forward(plan, m, S, keep=keep)
+    return (M, So, C), cache
 
 
-@primitive
-def _moments_flat(m, S, plan):
-    """``[M, S_out.ravel(), C.ravel()]`` as one flat array (one graph node for all outputs)."""
-    M, So, C, cache = forward(plan, m, S, keep=True)
-    flat = np.concatenate([M, So.ravel(), C.ravel()])
-    _PENDING_CACHE[id(flat)] = cache
-    return flat
-
-
-def _moments_vjp(argnums, ans, args, kwargs):
-    m, S, plan = args
-    cache = _PENDING_CACHE.pop(id(ans), None)
-    if cache is None:                                            # not from our forward: redo it
-        cache = forward(plan, m, S, keep=True)[3]
-    E, D = plan.E, plan.D
-
-    def vjp(g):
-        gm, gS = backward(plan, cache, g[:E], g[E:E + E * E].reshape(E, E),
-                          g[E + E * E:].reshape(D, E))
-        return tuple((gm, gS)[i] for i in argnums)
-
-    return vjp
-
-
-defvjp_argnums(_moments_flat, _moments_vjp)
+_moments = fused_primitive(
+    _kernel, lambda cache, args, argnums, g: backward(args[2], cache, *g),
+    lambda m, S, plan: ((plan.E,), (plan.E, plan.E), (plan.D, plan.E)))
 
 
 def moments(plan, m, S):
     """``(M [E], S_out [E, E], C [D, E])`` of :meth:`PBPModel.predict_moments` for validated
     ``m [D]``, ``S [D, D]``: plain numpy when neither is traced, otherwise one autograd
     primitive with the hand-written VJP."""
-    if not _is_boxed(m, S):
-        M, So, C, _ = forward(plan, np.asarray(m, float), np.asarray(S, float))
-        return M, So, C
-    E, D = plan.E, plan.D
-    if not _is_boxed(m):
-        m = np.asarray(m, float)
-    if not _is_boxed(S):
-        S = np.asarray(S, float)
-    flat = _moments_flat(m, S, plan)
-    return (flat[:E], anp.reshape(flat[E:E + E * E], (E, E)),
-            anp.reshape(flat[E + E * E:], (D, E)))
+    m = m if is_traced(m) else np.asarray(m, float)
+    S = S if is_traced(S) else np.asarray(S, float)
+    return _moments(m, S, plan)

@@ -81,3 +81,23 @@ class DynamicsModel(ABC):
     def _require_fitted(self):
         if not self.is_fitted:
             raise NotFittedError(f"{type(self).__name__} is not fitted: call fit(X, Y) first")
+
+
+class ReferenceMoments:
+    """A fitted model seen through its plain ``autograd.numpy`` moment statements.
+
+    ``PBPModel`` and ``ConvolutionProcessModel`` compute ``predict_moments`` by a numpy kernel
+    with a hand-written reverse mode and keep the same maths, written plainly, as
+    ``_predict_moments_reference``; this view exposes that statement as ``predict_moments``
+    (with ``input_dim`` and ``output_dim``), so a whole propagation can be run on it. It is the
+    oracle the fast paths are tested and benchmarked against.
+    """
+
+    def __init__(self, model):
+        if not callable(getattr(model, "_predict_moments_reference", None)):
+            raise TypeError(f"{type(model).__name__} has no reference moment statements")
+        self.model = model
+        self.input_dim, self.output_dim = model.input_dim, model.output_dim
+
+    def predict_moments(self, m, S):
+        return self.model._predict_moments_reference(m, S)

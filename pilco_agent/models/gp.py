@@ -47,10 +47,10 @@ import autograd.numpy as anp
 import numpy as np
 import scipy.linalg
 import scipy.optimize
-from autograd.extend import defvjp_argnums, primitive
 from threadpoolctl import threadpool_limits
 
 from pilco_agent import _validation
+from pilco_agent._fused import fused_primitive, is_traced
 from pilco_agent.linalg import FactorizationError, robust_cholesky
 from pilco_agent.models.base import DynamicsModel
 
@@ -286,46 +286,21 @@ def _backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True, want_bet
     return mbar, Sbar, inpbar, betabar, ellbar, sf2bar, iKbar
 
 
-# Forward intermediates of traced calls, handed from the primitive to its VJP maker (autograd
-# calls the maker right after the forward pass, with the very output object), keyed by id.
-_PENDING_CACHE: dict = {}
+def _se_kernel(m, S, X, beta, ell, sf2, iK, keep):
+    M, V, C, cache = _forward(m, S, X, beta, ell, sf2, iK, keep=keep)
+    return (M, V, C), cache
 
 
-@primitive
-def _se_moments_flat(m, S, X, beta, ell, sf2, iK):
-    """``[M, V.ravel(), C.ravel()]`` as one flat array (one autograd node for all outputs).
-
-    Only called on traced inputs (see :func:`se_moments`), so it keeps the intermediates.
-    """
-    M, V, C, cache = _forward(m, S, X, beta, ell, sf2, iK, keep=True)
-    flat = np.concatenate([M, V.ravel(), C.ravel()])
-    _PENDING_CACHE[id(flat)] = cache
-    return flat
+def _se_reverse(cache, args, argnums, g):
+    return _backward(cache, *g, *args, want_iK=6 in argnums, want_beta=3 in argnums)
 
 
-def _se_moments_vjp(argnums, ans, args, kwargs):
-    m, S, X, beta, ell, sf2, iK = args
-    E, D = ell.shape
-    cache = _PENDING_CACHE.pop(id(ans), None)
-    if cache is None:                                            # not from our forward: redo it
-        cache = _forward(m, S, X, beta, ell, sf2, iK, keep=True)[3]
-
-    def vjp(g):
-        gM = g[:E]
-        gV = g[E:E + E * E].reshape(E, E)
-        gC = g[E + E * E:].reshape(D, E)
-        grads = _backward(cache, gM, gV, gC, m, S, X, beta, ell, sf2, iK,
-                          want_iK=6 in argnums, want_beta=3 in argnums)
-        return tuple(grads[i] for i in argnums)
-
-    return vjp
+def _se_shapes(m, S, X, beta, ell, sf2, iK):
+    E, D = np.shape(ell)
+    return (E,), (E, E), (D, E)
 
 
-defvjp_argnums(_se_moments_flat, _se_moments_vjp)
-
-
-def _is_boxed(*values) -> bool:
-    return any(type(v).__module__.startswith("autograd") for v in values)
+_se_moments = fused_primitive(_se_kernel, _se_reverse, _se_shapes)
 
 
 def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None):
@@ -347,18 +322,10 @@ def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None):
     symmetrised first, so its gradient is symmetric. Untraced calls run the plain numpy forward.
     No input validation (hot path): callers validate at their public boundary.
     """
-    E, D = np.shape(lengthscales)
-    if not _is_boxed(m, S, X, beta, lengthscales, signal_variance, iK):
-        M, V, C, _ = _forward(np.asarray(m, float), np.asarray(S, float), np.asarray(X, float),
-                              np.asarray(beta, float), np.asarray(lengthscales, float),
-                              np.asarray(signal_variance, float),
-                              None if iK is None else np.asarray(iK, float))
-        return M, V, C
-    flat = _se_moments_flat(m, S, X, beta, lengthscales, signal_variance, iK)
-    M = flat[:E]
-    V = anp.reshape(flat[E:E + E * E], (E, E))
-    C = anp.reshape(flat[E + E * E:], (D, E))
-    return M, V, C
+    args = (m, S, X, beta, lengthscales, signal_variance, iK)
+    if not is_traced(*args):
+        args = tuple(None if a is None else np.asarray(a, float) for a in args)
+    return _se_moments(*args)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,91 @@
+"""Autograd glue for the hand-differentiated numpy kernels of the hot paths.
+
+A moment-matching step has several array outputs (mean, covariance, cross-covariance) computed
+by one numpy kernel whose reverse mode is written by hand. :func:`fused_primitive` makes such a
+kernel *one* autograd primitive: the outputs travel as one flat array (one graph node instead of
+dozens of recorded numpy operations), and the forward pass's intermediates reach the VJP without
+being recomputed. Untraced calls skip autograd and run the plain kernel.
+"""
+from __future__ import annotations
+
+import threading
+from math import prod
+
+import autograd.numpy as anp
+import numpy as np
+from autograd.extend import defvjp_argnums, primitive
+
+
+def is_traced(*values) -> bool:
+    """True if any value is an autograd box (traced), which must not be converted to numpy."""
+    return any(type(v).__module__.startswith("autograd") for v in values)
+
+
+def _offsets(shapes):
+    ends = np.cumsum([prod(s) for s in shapes])
+    return list(zip([0, *ends[:-1]], ends))
+
+
+def _piece(out, a, b, shape):
+    """``out[a:b]`` as an array of ``shape``, recording as few graph nodes as possible."""
+    if shape == ():
+        return out[a]
+    if len(shape) == 1:
+        return out[a:b]
+    return anp.reshape(out[a:b], shape)
+
+
+def fused_primitive(kernel, reverse, out_shapes):
+    """Wrap a numpy kernel with a hand-written reverse mode as one autograd primitive.
+
+    * ``kernel(*args, keep) -> (outputs, cache)``: ``outputs`` a tuple of arrays (or floats);
+      ``cache`` the intermediates ``reverse`` needs (only required when ``keep`` is true).
+    * ``reverse(cache, args, argnums, g_outputs) -> grads``: ``grads[i]`` is the gradient for
+      ``args[i]``, for every ``i`` in ``argnums`` (other entries are ignored; ``None`` means zero).
+    * ``out_shapes(*args) -> shapes`` of the outputs; called on traced arguments too, so it may
+      use only their shapes.
+
+    Returns ``f(*args) -> outputs``. Non-array arguments (plans, index lists) pass through
+    untouched. The cache is handed from the forward pass to the VJP maker, which autograd calls
+    right after it with the very output object, through one slot per thread (keyed by the
+    output's identity); a call from anywhere else recomputes the forward pass, so a stale cache
+    is never used and nothing accumulates.
+    """
+    slot = threading.local()
+
+    @primitive
+    def flat(*args):
+        outputs, cache = kernel(*args, keep=True)
+        out = np.concatenate([np.ravel(o) for o in outputs])
+        slot.pending = (id(out), cache)
+        return out
+
+    def vjp_maker(argnums, ans, args, kwargs):
+        pending = getattr(slot, "pending", None)
+        slot.pending = None
+        if pending is not None and pending[0] == id(ans):
+            cache = pending[1]
+        else:                                                   # not from our forward: redo it
+            cache = kernel(*args, keep=True)[1]
+        shapes = out_shapes(*args)
+        spans = _offsets(shapes)
+
+        def vjp(g):
+            g_outputs = [g[a:b].reshape(s) for (a, b), s in zip(spans, shapes)]
+            grads = reverse(cache, args, argnums, g_outputs)
+            return tuple(np.zeros(np.shape(args[i])) if grads[i] is None else grads[i]
+                         for i in argnums)
+
+        return vjp
+
+    defvjp_argnums(flat, vjp_maker)
+
+    def fused(*args):
+        if not is_traced(*args):
+            return kernel(*args, keep=False)[0]
+        shapes = out_shapes(*args)
+        out = flat(*args)
+        return tuple(_piece(out, a, b, s) for (a, b), s in zip(_offsets(shapes), shapes))
+
+    fused.flat, fused.vjp_maker, fused.slot = flat, vjp_maker, slot      # for tests
+    return fused
