@@ -119,6 +119,7 @@ def test_reproduce_end_to_end(tmp_path, capsys):
     assert (out / "results.jsonl").read_text().splitlines() == results
     report = (out / "report.md").read_text()
     assert "**Partial: 14 of 21 planned runs are finished.**" in report
+    assert "14 finished runs. Planned: agents gp, " in report and "seeds 0..2 (3 per" in report
     assert "| gp seeds 2;" not in report and "gp seeds 2;" in report and "ppo seeds 2." in report
     # nothing finished yet: a clear error, not an empty report
     empty = [a if a != str(out) else str(tmp_path / "empty") for a in args]

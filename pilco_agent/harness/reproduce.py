@@ -328,7 +328,8 @@ def _report(t41, t42, ratio_md, files, exp, P, runs, missing=None) -> str:
                    + ". Every table and figure below is over the finished runs only; rerun "
                    "the same command without `--report-only` to finish the sweep."), ""]
     lines += [
-        (f"{len(runs)} runs: agents {', '.join(a.label for a in exp.agents)}; seeds "
+        (f"{len(runs)} finished runs. Planned: agents "
+         f"{', '.join(a.label for a in exp.agents)}; seeds "
         f"{seeds[0]}..{seeds[-1]} ({len(seeds)} per agent"
         + "".join(f"; {a.label}: {len(a.seeds)}" for a in exp.agents if a.seeds is not None)
         + f"); PILCO P = {P} iterations; "
