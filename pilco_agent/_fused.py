@@ -89,3 +89,28 @@ def fused_primitive(kernel, reverse, out_shapes):
 
     fused.flat, fused.vjp_maker, fused.slot = flat, vjp_maker, slot      # for tests
     return fused
+
+
+def plan_moments(forward, backward):
+    """``moments(plan, m [D], S [D, D]) -> (M [E], V [E, E], C [D, E])`` as one primitive.
+
+    For a model whose moment kernel runs over per-fit constants ``plan`` (with ``plan.D``
+    inputs and ``plan.E`` outputs): ``forward(plan, m, S, keep) -> (M, V, C, cache)`` and
+    ``backward(plan, cache, gM, gV, gC) -> (gm, gS)``. Differentiable in ``m`` and ``S``; plain
+    numpy when neither is traced. The primitive itself is ``moments.fused``.
+    """
+    def kernel(m, S, plan, keep):
+        M, V, C, cache = forward(plan, m, S, keep=keep)
+        return (M, V, C), cache
+
+    fused = fused_primitive(
+        kernel, lambda cache, args, argnums, g: backward(args[2], cache, *g),
+        lambda m, S, plan: ((plan.E,), (plan.E, plan.E), (plan.D, plan.E)))
+
+    def moments(plan, m, S):
+        m = m if is_traced(m) else np.asarray(m, float)
+        S = S if is_traced(S) else np.asarray(S, float)
+        return fused(m, S, plan)
+
+    moments.fused = fused
+    return moments

@@ -168,8 +168,8 @@ def test_one_traced_argument_and_recomputed_q(models, monkeypatch):
     again = autograd.grad(f_new, (0, 1))(m, S)
     for a, b in zip(again, kept):
         np.testing.assert_array_equal(a, b)
-    flat = _cp_vjp._moments.flat(m, S, plan)           # plain call: nothing pending
-    vjp = _cp_vjp._moments.vjp_maker((0, 1), flat.copy(), (m, S, plan), {})
+    flat = _cp_vjp.moments.fused.flat(m, S, plan)           # plain call: nothing pending
+    vjp = _cp_vjp.moments.fused.vjp_maker((0, 1), flat.copy(), (m, S, plan), {})
     E = 3
     g = np.concatenate([cot[0], cot[1].ravel(), cot[2].ravel()])
     gm, gS = vjp(g)

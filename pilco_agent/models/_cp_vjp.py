@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pilco_agent._fused import fused_primitive, is_traced
+from pilco_agent._fused import plan_moments
 
 #: the forward keeps ``exp(log Q)`` ``[P, N, N]`` for the backward pass up to this many
 #: entries (128 MB); above it the backward recomputes it (one batched product and an ``exp``)
@@ -220,20 +220,6 @@ def backward(plan, cache, gM, gCov, gC):
     return -np.sum(g_eta, axis=0), gS
 
 
-def _kernel(m, S, plan, keep):
-    M, Cov, C, cache = forward(plan, m, S, keep=keep)
-    return (M, Cov, C), cache
-
-
-_moments = fused_primitive(
-    _kernel, lambda cache, args, argnums, g: backward(args[2], cache, *g),
-    lambda m, S, plan: ((plan.E,), (plan.E, plan.E), (plan.D, plan.E)))
-
-
-def moments(plan, m, S):
-    """``(M [E], Cov [E, E], C [D, E])`` of :func:`cp_moments` for validated ``m [D]``,
-    ``S [D, D]``: plain numpy when neither is traced, otherwise one autograd primitive with
-    the hand-written VJP (with respect to ``m`` and ``S``)."""
-    m = m if is_traced(m) else np.asarray(m, float)
-    S = S if is_traced(S) else np.asarray(S, float)
-    return _moments(m, S, plan)
+#: ``(M [E], Cov [E, E], C [D, E])`` of :func:`~pilco_agent.models.convolution.cp_moments` for
+#: validated ``m [D]``, ``S [D, D]``, with the hand-written VJP (w.r.t. ``m`` and ``S``).
+moments = plan_moments(forward, backward)

@@ -29,7 +29,7 @@ import math
 import numpy as np
 import scipy.special as sps
 
-from pilco_agent._fused import fused_primitive, is_traced
+from pilco_agent._fused import plan_moments
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _TINY = 1e-300
@@ -403,20 +403,6 @@ def backward(plan, cache, gM, gS, gC):
     return gmn / plan.xs, gSn / plan.xs2
 
 
-def _kernel(m, S, plan, keep):
-    M, So, C, cache = forward(plan, m, S, keep=keep)
-    return (M, So, C), cache
-
-
-_moments = fused_primitive(
-    _kernel, lambda cache, args, argnums, g: backward(args[2], cache, *g),
-    lambda m, S, plan: ((plan.E,), (plan.E, plan.E), (plan.D, plan.E)))
-
-
-def moments(plan, m, S):
-    """``(M [E], S_out [E, E], C [D, E])`` of :meth:`PBPModel.predict_moments` for validated
-    ``m [D]``, ``S [D, D]``: plain numpy when neither is traced, otherwise one autograd
-    primitive with the hand-written VJP."""
-    m = m if is_traced(m) else np.asarray(m, float)
-    S = S if is_traced(S) else np.asarray(S, float)
-    return _moments(m, S, plan)
+#: ``(M [E], S_out [E, E], C [D, E])`` of :meth:`PBPModel.predict_moments` for validated
+#: ``m [D]``, ``S [D, D]``, with the hand-written VJP (w.r.t. ``m`` and ``S``).
+moments = plan_moments(forward, backward)
