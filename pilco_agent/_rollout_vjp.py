@@ -32,7 +32,7 @@ from autograd.core import VJPNode, add_outgrads
 from autograd.tracer import getval, isbox, new_box, toposort, trace_stack
 
 from pilco_agent._fused import fused_primitive, is_traced
-from pilco_agent._validation import psd_within_roundoff
+from pilco_agent._validation import ROLLOUT_PSD_MARGIN, psd_within_roundoff
 from pilco_agent.costs.base import Cost, objective
 from pilco_agent.moments import (
     _af_backward,
@@ -144,14 +144,15 @@ def _solve_jittered(A, B):
 def _clip_roundoff(S):
     """``S`` with round-off-level negative eigenvalues set to 0 (a nearly certain state's model
     input has covariances ~1e-8 whose smallest eigenvalue comes out ~ -1e-9 and fails the
-    model's PSD check; a 10-iteration run died on it). Only eigenvalues within ten times the
-    round-off allowance of :func:`~pilco_agent._validation.psd_within_roundoff` are clipped; a
+    model's PSD check; a 10-iteration run died on it). Only eigenvalues within
+    :data:`~pilco_agent._validation.ROLLOUT_PSD_MARGIN` times the round-off allowance of
+    :func:`~pilco_agent._validation.psd_within_roundoff` are clipped; a
     clearly indefinite ``S`` is returned as it is, for the model's check to report. The
     backward pass treats the clip as the identity."""
     if not np.all(np.isfinite(S)):   # broken upstream: leave it to the model and the checks
         return S
     lam, V = np.linalg.eigh(0.5 * (S + S.T))
-    if lam[0] >= 0 or not psd_within_roundoff(lam[0], lam[-1], margin=10.0):
+    if lam[0] >= 0 or not psd_within_roundoff(lam[0], lam[-1], margin=ROLLOUT_PSD_MARGIN):
         return S
     return (V * np.maximum(lam, 0.0)) @ V.T
 

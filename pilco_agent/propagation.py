@@ -31,7 +31,7 @@ from pilco_agent._rollout_vjp import (
     propagate_reference,
     propagate_step,
 )
-from pilco_agent._validation import check_mean_cov, psd_within_roundoff
+from pilco_agent._validation import ROLLOUT_PSD_MARGIN, check_mean_cov, psd_within_roundoff
 from pilco_agent.moments import angle_features, angle_features_point
 
 logger = logging.getLogger("pilco_agent")
@@ -43,14 +43,16 @@ class CovarianceError(np.linalg.LinAlgError):
 
 def check_state(t: int, m, S, model, context: str = "") -> None:
     """Raise :class:`CovarianceError` naming the model, ``context`` (e.g. the agent's
-    iteration) and step ``t`` unless ``m [D]`` is finite and ``S [D, D]`` finite and PSD."""
+    iteration) and step ``t`` unless ``m [D]`` is finite and ``S [D, D]`` finite and PSD (up to
+    :data:`~pilco_agent._validation.ROLLOUT_PSD_MARGIN` times the round-off allowance, the
+    margin within which the next step repairs its model input)."""
     where = (f"{context}: " if context else "") + (f"the {type(model).__name__} rollout's "
                                                    f"predicted state at step {t}")
     if not (np.all(np.isfinite(m)) and np.all(np.isfinite(S))):
         raise CovarianceError(f"{where} is not finite (mean {np.asarray(m).tolist()}); the "
                               f"model's moments broke down")
     lam = np.linalg.eigvalsh(0.5 * (S + np.transpose(S)))
-    if not psd_within_roundoff(lam[0], lam[-1]):
+    if not psd_within_roundoff(lam[0], lam[-1], margin=ROLLOUT_PSD_MARGIN):
         raise CovarianceError(f"{where} has a covariance that is not positive semi-definite "
                               f"(eigenvalues {lam[0]:.3g} ... {lam[-1]:.3g}); the model's "
                               f"predictive covariance is numerically broken (a larger noise "

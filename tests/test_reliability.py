@@ -210,6 +210,20 @@ def test_non_psd_rollout_raises_naming_model_and_iteration():
     assert a.iteration == 0 and a.n_trials == 1          # nothing half-recorded
 
 
+def test_state_check_allows_rollout_roundoff_and_nothing_more():
+    """A convolution-process run of the thesis sweep died at step 56 on a nearly certain state
+    (eigenvalues -1.78e-9 ... 1.11e-8): round-off of its kernel sums, which the next step's
+    clip of the model input repairs. Clearly indefinite states still stop the rollout."""
+    from pilco_agent.propagation import check_state
+
+    V = np.linalg.qr(np.random.default_rng(0).normal(size=(2, 2)))[0]
+    certain = V @ np.diag([-1.78e-9, 1.11e-8]) @ V.T
+    check_state(56, np.zeros(2), certain, GPModel())
+    for lam in ([-2e-8, 1.1e-8], [-1e-4, 1.0]):
+        with pytest.raises(CovarianceError, match="step 56 has a covariance that is not positive"):
+            check_state(56, np.zeros(2), V @ np.diag(lam) @ V.T, GPModel())
+
+
 class FlakyGP(GPModel):
     """A GP whose moments are NaN during the second and third objective evaluation of every
     policy search (counted per fit), i.e. at L-BFGS trial points."""
