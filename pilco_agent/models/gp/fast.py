@@ -56,16 +56,19 @@ def se_forward(m, S, X, beta, ell, sf2, iK, keep=False):
     UbP = Ub @ Pm
     ha = logk[ia] + 0.5 * np.einsum("pnd,pnd->pn", UaP, Ua) - 0.5 * logdetR[:, None]
     hb = logk[ib] + 0.5 * np.einsum("pnd,pnd->pn", UbP, Ub)
-    ones = np.ones((ia.size, N, 1))
-    # one GEMM for the whole exponent: [UaP, ha, 1] [Ub, 1, hb]^T
-    left = np.concatenate([UaP, ha[:, :, None], ones], axis=2)
-    right = np.concatenate([Ub, ones, hb[:, :, None]], axis=2)
-    Q = left @ right.transpose(0, 2, 1)
+    # one GEMM for the whole exponent: [UaP, ha, 1] [Ub, 1, hb]^T (the right factor built
+    # transposed and contiguous: OpenBLAS is faster on it than on a transposed view)
+    left = np.concatenate([UaP, ha[:, :, None], np.ones((ia.size, N, 1))], axis=2)
+    right_t = np.concatenate([Ub.transpose(0, 2, 1), np.ones((ia.size, 1, N)), hb[:, None, :]],
+                             axis=1)
+    Q = left @ right_t
     np.exp(Q, out=Q)                                             # [P, N, N]
     Qbb = (Q @ beta[ib][:, :, None])[:, :, 0]                    # Q_ab beta_b, [P, N]
     vals = np.einsum("pn,pn->p", beta[ia], Qbb) - M[ia] * M[ib]
     if iK is not None:
-        vals[diag_pos] += sf2 - np.einsum("enk,enk->e", iK, Q[diag_pos])
+        # tr(iK_a Q_aa) as one dot product per output (no copy of Q's diagonal pairs)
+        vals[diag_pos] += sf2 - np.array([np.dot(iK[e].ravel(), Q[p].ravel())
+                                          for e, p in enumerate(diag_pos)])
     V = (scatter @ vals).reshape(E, E)
     if not keep:
         return M, V, C, None
@@ -98,9 +101,11 @@ def se_backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True, want_b
     gM = gM - (gV + gV.T) @ M
     ba, bb = beta[ia], beta[ib]
     Ua, Ub, UaP, UbP, Pm = U[ia], U[ib], c["UaP"], c["UbP"], c["Pm"]
-    # H = W o Q: row sums rs, column sums cs, H Ub and H^T UaP (two GEMMs over Q)
-    QbUb = Q @ (bb[:, :, None] * Ub)                             # [P, N, D]
-    QtaUaP = Q.transpose(0, 2, 1) @ np.concatenate([ba[:, :, None] * UaP, ba[:, :, None]], 2)
+    # H = W o Q: row sums rs, column sums cs, H Ub and H^T UaP (two GEMMs over Q), each as
+    # (thin^T @ Q or Q^T)^T: OpenBLAS runs these about 1.5-3x faster than Q @ thin
+    QbUb = ((bb[:, None, :] * Ub.transpose(0, 2, 1)) @ Q.transpose(0, 2, 1)).transpose(0, 2, 1)
+    QtaUaP = (np.concatenate([ba[:, None, :] * UaP.transpose(0, 2, 1), ba[:, None, :]], axis=1)
+              @ Q).transpose(0, 2, 1)                            # [P, N, D + 1]
     Qta = QtaUaP[:, :, D]                                        # Q_ab^T beta_a, [P, N]
     if want_beta:
         np.add.at(betabar, ia, gp[:, None] * Qbb)
@@ -112,9 +117,13 @@ def se_backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True, want_b
     if iK is not None:
         gd = gp[diag_pos]
         sf2bar += gd
-        iKQ = iK * Q[diag_pos]                                   # [E, N, N], symmetric
+        iKQ = np.empty_like(iK)                                  # [E, N, N], symmetric
+        for e, p in enumerate(diag_pos):
+            np.multiply(iK[e], Q[p], out=iKQ[e])
         # Ua = Ub = U_a on the diagonal
-        prod = iKQ @ np.concatenate([U, UaP[diag_pos], np.ones((E, inp.shape[0], 1))], axis=2)
+        thin_t = np.concatenate([U.transpose(0, 2, 1), UaP[diag_pos].transpose(0, 2, 1),
+                                 np.ones((E, 1, inp.shape[0]))], axis=1)
+        prod = (thin_t @ iKQ).transpose(0, 2, 1)                 # iKQ @ [U, UaP, 1]
         rsd = gd[:, None] * prod[:, :, 2 * D]                    # iKQ symmetric: rows = columns
         rs[diag_pos] -= rsd
         cs[diag_pos] -= rsd
