@@ -172,7 +172,7 @@ def test_tip_and_cost_geometry():
     np.testing.assert_allclose(spec.success.distances(x), np.sqrt(d2), rtol=1e-12)
     assert spec.success.radius == pytest.approx(0.1)
     assert spec.agent_defaults == {"n_random_trials": 1, "horizon_extension": 0.0,
-                                   "n_iterations": 15,
+                                   "n_iterations": 15, "dynamics": "sparse-gp",
                                    "policy_kwargs": {"n_basis": 10}}
     np.testing.assert_allclose(spec.start_cov, 0.01 * np.eye(4))
 
