@@ -132,9 +132,12 @@ def _add_eval(p, every=True):
                    help="seed of the evaluation episodes, the same for every agent (default "
                         "10000)")
     if every:
-        g.add_argument("--eval-every", type=_positive, default=1000,
-                       help="SB3 agents: environment steps between evaluations (default 1000);"
-                            " PILCO agents are evaluated after every trial")
+        g.add_argument("--eval-every", type=_positive, default=None, metavar="N",
+                       help="default: every agent on the common grid of interaction times "
+                            "(one point per trial up to 60 s, then every 20 s rounded up to "
+                            "whole trials; pendulum: every 40 steps to 600, then every 200). "
+                            "N: SB3 agents every N environment steps and PILCO agents after "
+                            "every trial (the schedule of the records made before the grid)")
 
 
 def _add_env(p):
@@ -345,25 +348,31 @@ def _cmd_evaluate(args) -> int:
 
 
 def _summary_markdown(runs) -> str:
-    from pilco_agent.harness.metrics import aggregate, fmt
+    """``summary.md`` of ``compare``: one row per agent (:func:`~pilco_agent.harness.metrics.
+    aggregate`), failures kept (censored) in the times to the first success; a legend under
+    it."""
+    from pilco_agent.harness.metrics import CENSORED_LEGEND, aggregate, ci_cell, fmt, km_cell
     agg = aggregate(runs)
-    rows = [("| agent | runs | interaction (median) | success rate | completion time (median)"
-            " | interaction to first success (median [q25, q75]) | training episodes before the "
-            "first success (median) | J (median [q25, q75]) | wall clock (median) |"),
-            "|---|---|---|---|---|---|---|---|---|"]
+    rows = [("| agent | runs | interaction (median) | success rate [95% CI] | completion time "
+             "(median) | KM median s to first success [95% CI] (IQR), learned from | KM median "
+             "s to first success [95% CI] (IQR), with trial | runs solved | training episodes "
+             "before the first success (median, solved runs) | J mean [95% CI] | "
+             "J (median [q25, q75]) | wall clock (median) |"),
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, a in agg.items():
-        fs, J = a["first_success_seconds"], a["J"]
+        J, km = a["J"], a["time_to_first_success"] or {}
         runs_cell = f"{a['n_runs']}" + (f" ({a['n_errors']} ended by an error)"
                                          if a["n_errors"] else "")
         rows.append(f"| {name} | {runs_cell} | {fmt(a['interaction_seconds']['median'], '.0f')}"
-                    f" s | {fmt(a['success_rate'], none='not measured')} | "
-                    f"{fmt(a['completion_time']['median'])} s |"
-                    f" {fmt(fs['median'], '.1f')} s [{fmt(fs['q25'], '.1f')}, "
-                    f"{fmt(fs['q75'], '.1f')}] | "
+                    f" s | {ci_cell(a['success_rate'], a['success_rate_ci'], none='not measured')}"
+                    f" | {fmt(a['completion_time']['median'])} s | "
+                    f"{km_cell(km.get('learned'))} | {km_cell(km.get('with_trial'))} | "
+                    f"{fmt(a['runs_solved'], none='not measured')} | "
                     f"{fmt(a['trials_to_first_success']['median'], '.0f')} | "
+                    f"{ci_cell(J['mean'], a['J_mean_ci'])} | "
                     f"{fmt(J['median'])} [{fmt(J['q25'])}, {fmt(J['q75'])}] | "
                     f"{fmt(a['wall_seconds']['median'], '.0f')} s |")
-    return "\n".join(rows)
+    return "\n".join(rows) + "\n\n" + CENSORED_LEGEND
 
 
 def _cmd_compare(args) -> int:

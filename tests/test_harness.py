@@ -166,18 +166,18 @@ def test_run_summary_aggregate_and_learning_curve_hand_computed():
     assert r["slow"]["best_rate"] == 0.5
     from pilco_agent.harness.reproduce import _ratio_table
     table = _ratio_table(r)
-    assert "| slow | 0.70 | not reached in 300 s | > 25 | 0.50 |" in table
-    assert "| a | 0.70 | 12.0 s | 1.0 | 0.70 |" in table
+    assert "| slow | 0.70 | not reached in 300 s | > 25 | 0.50 | - |" in table
+    assert "| a | 0.70 | 12.0 s | 1.0 | 0.70 | - |" in table
     from pilco_agent.harness.reproduce import _ratio_md
     gp = {"seconds": [4.0, 8.0, 12.0], "success_rate": [0.0, 0.6, 0.95]}
     sac = {"seconds": [100.0, 200.0, 300.0], "success_rate": [0.2, 0.5, 0.92]}
     rows = _ratio_md({"gp": gp, "sac": sac}).splitlines()[2:]
-    assert rows == ["| gp | 0.95 | 12.0 s | 1.0 | 0.95 |",
-                    "| sac | 0.95 | not reached in 300 s | > 25 | 0.92 |",
-                    "| gp | 0.90 | 12.0 s | 1.0 | 0.95 |",
-                    "| sac | 0.90 | 300.0 s | 25.0 | 0.92 |",
-                    "| gp | 0.50 | 8.0 s | 1.0 | 0.95 |",
-                    "| sac | 0.50 | 200.0 s | 25.0 | 0.92 |"]
+    assert rows == ["| gp | 0.95 | 12.0 s | 1.0 | 0.95 | - |",
+                    "| sac | 0.95 | not reached in 300 s | > 25 | 0.92 | - |",
+                    "| gp | 0.90 | 12.0 s | 1.0 | 0.95 | - |",
+                    "| sac | 0.90 | 300.0 s | 25.0 | 0.92 | - |",
+                    "| gp | 0.50 | 8.0 s | 1.0 | 0.95 | - |",
+                    "| sac | 0.50 | 200.0 s | 25.0 | 0.92 | - |"]
     ev = evaluation_summary([{"success": True, "completion_time": 1.0, "J": 3.0},
                              {"success": False, "completion_time": None, "J": 5.0}])
     assert ev["success_rate"] == 0.5 and ev["J_mean"] == 4.0 and ev["completion_time"] == 1.0

@@ -29,6 +29,7 @@ from collections.abc import Iterable
 
 from pilco_agent.agent.archive import pid_alive
 from pilco_agent.harness.agents import build_agent, check_kind, is_pilco, make_env
+from pilco_agent.harness.evaluation import DEFAULT_GRID
 from pilco_agent.serialization import jsonable
 
 logger = logging.getLogger("pilco_agent")
@@ -50,8 +51,9 @@ class AgentSpec:
 
     ``kind``: one of :data:`~pilco_agent.harness.agents.AGENT_KINDS`; ``kwargs``: overrides of
     its settings; ``budget``: environment steps (default: the experiment's); ``n_iterations``:
-    PILCO only, learning iterations instead of a step budget; ``eval_every``: SB3 only, steps
-    between evaluations (default: the experiment's); ``name``: label in tables (default: kind);
+    PILCO only, learning iterations instead of a step budget; ``eval_every``: steps between
+    evaluations for SB3, with PILCO after every trial (default: the experiment's; ``None``
+    there: the common grid); ``name``: label in tables (default: kind);
     ``seeds``: this agent's seeds (default: the experiment's), e.g. fewer for a costly agent.
     """
 
@@ -86,8 +88,10 @@ class AgentSpec:
 class Experiment:
     """Env, agents, default budget (env steps), evaluation schedule and seeds.
 
-    ``eval_episodes`` seeded episodes (``eval_seed``) per evaluation, PILCO after every trial,
-    SB3 every ``eval_every`` steps; ``diagnostics``: PILCO iterations after which the model is
+    ``eval_episodes`` seeded episodes (``eval_seed``) per evaluation, every agent on the common
+    grid of :func:`~pilco_agent.harness.evaluation.eval_grid` with ``eval_grid``'s settings
+    (``eval_every=None``, the default), or with ``eval_every = N``: SB3 every ``N`` steps,
+    PILCO after every trial; ``diagnostics``: PILCO iterations after which the model is
     measured on the phase-portrait grid (:mod:`~pilco_agent.harness.diagnostics`; pendulum
     only), with the full grids kept for the run of the first seed.
     """
@@ -97,7 +101,8 @@ class Experiment:
     env_id: str = DEFAULT_ENV
     env_kwargs: dict = dataclasses.field(default_factory=dict)
     budget: int = 440
-    eval_every: int = 1000
+    eval_every: int | None = None
+    eval_grid: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_GRID))
     eval_episodes: int = 10
     eval_seed: int = 10_000
     diagnostics: tuple = ()
@@ -111,19 +116,24 @@ class Experiment:
         labels = [a.label for a in self.agents]
         if len(set(labels)) != len(labels):
             raise ValueError(f"agent labels must be unique, got {labels}")
-        if int(self.eval_episodes) < 1 or int(self.budget) < 1 or int(self.eval_every) < 1:
+        if int(self.eval_episodes) < 1 or int(self.budget) < 1 or (
+                self.eval_every is not None and int(self.eval_every) < 1):
             raise ValueError("budget, eval_every and eval_episodes must be >= 1")
+        unknown = set(self.eval_grid) - set(DEFAULT_GRID)
+        if unknown:
+            raise ValueError(f"eval_grid takes {sorted(DEFAULT_GRID)}, got {sorted(unknown)}")
 
     def tasks(self) -> list[dict]:
         """One JSON-able task per (agent, seed), with its key."""
         out = []
         for spec in self.agents:
+            every = spec.eval_every or self.eval_every
             for seed in (spec.seeds if spec.seeds is not None else self.seeds):
                 task = {
                     "agent": spec.label, "kind": spec.kind, "kwargs": copy.deepcopy(spec.kwargs),
                     "budget": int(spec.budget or self.budget),
                     "n_iterations": spec.n_iterations,
-                    "eval_every": int(spec.eval_every or self.eval_every),
+                    "eval_every": None if every is None else int(every),
                     "env_id": self.env_id, "env_kwargs": copy.deepcopy(self.env_kwargs),
                     "eval_episodes": int(self.eval_episodes), "eval_seed": int(self.eval_seed),
                     "diagnostics": [int(i) for i in self.diagnostics] if is_pilco(spec.kind)
@@ -131,6 +141,9 @@ class Experiment:
                     "diagnostics_grid": self.diagnostics_grid,
                     "keep_grids": bool(self.diagnostics) and seed == self.seeds[0],
                 }
+                if every is None:   # the common grid; an explicit eval_every keeps old keys
+                    task["eval_grid"] = {**DEFAULT_GRID, **{k: float(v) for k, v in
+                                                            self.eval_grid.items()}}
                 task["config_hash"] = config_hash(task)
                 task["seed"] = int(seed)
                 task["key"] = f"{spec.label}|seed={seed}|{task['config_hash']}"
@@ -187,6 +200,7 @@ def _run_task(task: dict) -> dict:
     from pilco_agent.harness.evaluation import (
         EvalSchedule,
         env_clock,
+        eval_grid,
         pilco_eval_callback,
         sb3_eval_callback,
     )
@@ -198,13 +212,16 @@ def _run_task(task: dict) -> dict:
                             task["eval_seed"], dt)
     agent = build_agent(kind, env, task["seed"], task["kwargs"])
     record = {k: v for k, v in task.items()}
+    # the common grid (tasks without eval_every); records before it had eval_every only
+    grid = eval_grid(env, **task["eval_grid"]) if task.get("eval_every") is None else None
+    record["eval_grid_steps"] = None if grid is None else dataclasses.asdict(grid)
     if is_pilco(kind):
         snaps = None
         if task["diagnostics"]:
             from pilco_agent.harness.diagnostics import ModelSnapshots
             snaps = ModelSnapshots(env, task["diagnostics"], task["diagnostics_grid"],
                                    keep_grids=task["keep_grids"])
-        cb = pilco_eval_callback(schedule, t0, snaps)
+        cb = pilco_eval_callback(schedule, t0, snaps, grid=grid)
         if task["n_iterations"] is not None:
             error = _guarded(agent.learn, task, n_iterations=task["n_iterations"], callback=cb)
         else:
@@ -214,7 +231,7 @@ def _run_task(task: dict) -> dict:
         record["trials"] = int(agent.n_trials)
         record["diagnostics"] = snaps.result() if snaps is not None else None
     else:
-        cb = sb3_eval_callback(schedule, task["eval_every"], t0)
+        cb = sb3_eval_callback(schedule, grid if grid is not None else task["eval_every"], t0)
         error = _guarded(agent.learn, task, total_timesteps=task["budget"], callback=cb)
         record["history"] = []
         record["timesteps"] = int(agent.num_timesteps)

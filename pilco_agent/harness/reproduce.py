@@ -29,7 +29,16 @@ import numpy as np
 from pilco_agent import registry
 from pilco_agent.harness.agents import PILCO_PREFIX, SB3_KINDS, is_pilco
 from pilco_agent.harness.experiment import AgentSpec, Experiment, run_experiment
-from pilco_agent.harness.metrics import aggregate, fmt, interaction_ratio, learning_curve
+from pilco_agent.harness.metrics import (
+    CENSORED_LEGEND,
+    aggregate,
+    ci_cell,
+    fmt,
+    interaction_ratio,
+    km_cell,
+    learning_curve,
+    ratio_ci,
+)
 
 #: reproduction groups of models: the thesis' BNN is run with both PBP propagations
 MODEL_GROUPS = {"pbp": ("pbp-diagonal", "pbp-full")}
@@ -88,7 +97,7 @@ def snapshot_iterations(P: int) -> list[int]:
 
 
 def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
-                     sb3_budget=20_000, eval_every=1000, eval_episodes=10, pilco_kwargs=None,
+                     sb3_budget=20_000, eval_every=None, eval_episodes=10, pilco_kwargs=None,
                      dynamics_kwargs=None, sb3_kwargs=None, first_seed=0, grid=None,
                      eval_seed=10_000, sb3_trials=None):
     """The :class:`Experiment` of :func:`reproduce` (see there for the arguments)."""
@@ -108,7 +117,8 @@ def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations
     sb3_seeds = None if sb3_trials is None else range(first_seed, first_seed + int(sb3_trials))
     for name in parse_sb3(sb3):
         agents.append(AgentSpec(name, dict(sb3_kwargs.get(name, {})), budget=int(sb3_budget),
-                                eval_every=int(eval_every), seeds=sb3_seeds))
+                                eval_every=None if eval_every is None else int(eval_every),
+                                seeds=sb3_seeds))
     if not agents:
         raise ValueError("nothing to run: give at least one model or SB3 agent")
     return Experiment(agents, seeds=range(first_seed, first_seed + int(trials)),
@@ -117,7 +127,7 @@ def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations
 
 
 def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
-              sb3_budget=20_000, eval_every=1000, eval_episodes=10, pilco_kwargs=None,
+              sb3_budget=20_000, eval_every=None, eval_episodes=10, pilco_kwargs=None,
               dynamics_kwargs=None, sb3_kwargs=None, backend="joblib", n_jobs=2,
               scheduler=None, client=None, progress=True, grid=None,
               eval_seed=10_000, sb3_trials=None, report_only=False) -> dict:
@@ -126,8 +136,11 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
     ``trials`` seeds per agent (0, 1, ...); ``models``: PILCO dynamics, aliases of
     :mod:`pilco_agent.registry` (``gp``, ``pbp-full``, ``pbp-diagonal``, ``cp``, ...; ``pbp``
     here means both propagations); ``sb3``: ``sac``, ``td3``, ``ppo``;
-    ``iterations``: PILCO's ``P``; ``sb3_budget``: SB3 env steps, evaluated every
-    ``eval_every``; ``pilco_kwargs``: PilcoAgent overrides for every model;
+    ``iterations``: PILCO's ``P``; ``sb3_budget``: SB3 env steps; ``eval_every``: ``None``
+    (default) evaluates every agent on the common grid
+    (:func:`~pilco_agent.harness.evaluation.eval_grid`), ``N`` the SB3 agents every ``N``
+    steps and PILCO after every trial (the schedule of the records before the grid);
+    ``pilco_kwargs``: PilcoAgent overrides for every model;
     ``dynamics_kwargs``: ``{model: kwargs}``; ``sb3_kwargs``: ``{name: kwargs}``;
     ``sb3_trials``: seeds per SB3 agent (default ``trials``; SB3 runs cost far more wall clock
     than PILCO's on a small machine); ``report_only``: run nothing, write the outputs from the
@@ -232,7 +245,7 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
     t42 = _table_4_2(agg, exp, pilco_labels, sb3_labels, P)
     ratio_md = ""
     if "gp" in curves:
-        ratio_md = _ratio_md(curves)
+        ratio_md = _ratio_md(curves, runs_by_agent=by_agent)
     with open(path("table_4_2.md"), "w") as fh:
         fh.write(t42 + "\n\n" + ratio_md + "\n")
 
@@ -262,11 +275,12 @@ def _table_4_1(by_agent, labels, P) -> str:
 
 def _table_4_2(agg, exp, pilco_labels, sb3_labels, P) -> str:
     specs = {a.label: a for a in exp.agents}
-    rows = [("| agent | interaction budget | runs | success rate | completion time in episode "
-            "(median) | interaction to first success (median [q25, q75]) | training episodes "
-            "before it (median) | J (mean) | J (median [q25, q75]) | wall clock per run "
-            "(median) | thesis success / T / J |"),
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [("| agent | interaction budget | runs | success rate [95% CI] | completion time in "
+             "episode (median) | KM median s to first success [95% CI] (IQR), learned from | "
+             "KM median s to first success [95% CI] (IQR), with trial | runs solved | "
+             "training episodes before it (median, solved runs) | J mean [95% CI] | "
+             "J (median [q25, q75]) | wall clock per run (median) | thesis success / T / J |"),
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in pilco_labels + sb3_labels:
         if m not in agg:
             continue
@@ -275,37 +289,54 @@ def _table_4_2(agg, exp, pilco_labels, sb3_labels, P) -> str:
         budget = (f"P = {P} iterations ({fmt(a['interaction_seconds']['median'], '.1f')} s)"
                   if m in pilco_labels else f"{s.budget} steps "
                   f"({fmt(a['interaction_seconds']['median'], '.0f')} s)")
-        fs = a["first_success_seconds"]
+        km = a["time_to_first_success"] or {}
         J = a["J"]
         th = THESIS_TABLE_4_2.get(_thesis_name(m)) if m in pilco_labels else None
         ref = f"{th[0]:.2f} / {th[1]:.2f} s / {th[2]:.2f}" if th else "-"
         rows.append(
-            f"| {m} | {budget} | {_runs_cell(a)} | {fmt(a['success_rate'])} | "
+            f"| {m} | {budget} | {_runs_cell(a)} | "
+            f"{ci_cell(a['success_rate'], a['success_rate_ci'], none='not measured')} | "
             f"{fmt(a['completion_time']['median'], '.2f')} s | "
-            f"{fmt(fs['median'], '.1f')} s [{fmt(fs['q25'], '.1f')}, {fmt(fs['q75'], '.1f')}] "
-            f"({fmt(a['runs_solved'])} of runs) | "
-            f"{fmt(a['trials_to_first_success']['median'], '.0f')} | {fmt(J['mean'])} | "
+            f"{km_cell(km.get('learned'))} | {km_cell(km.get('with_trial'))} | "
+            f"{fmt(a['runs_solved'])} | "
+            f"{fmt(a['trials_to_first_success']['median'], '.0f')} | "
+            f"{ci_cell(J['mean'], a['J_mean_ci'])} | "
             f"{fmt(J['median'])} [{fmt(J['q25'])}, {fmt(J['q75'])}] | "
             f"{fmt(a['wall_seconds']['median'], '.0f')} s | {ref} |")
-    return "\n".join(rows)
+    return "\n".join(rows) + "\n\n" + CENSORED_LEGEND
 
 
 def _runs_cell(a) -> str:
     return f"{a['n_runs']}" + (f" ({a['n_errors']} ended by an error)" if a["n_errors"] else "")
 
 
-def _ratio_md(curves, reference="gp") -> str:
-    """The ratio table at the reference's final success rate and the lower ``RATIO_RATES``."""
+def _ratio_md(curves, reference="gp", runs_by_agent=None) -> str:
+    """The ratio table at the reference's final success rate and the lower ``RATIO_RATES``;
+    with ``runs_by_agent`` (``{agent: runs}``) a bootstrap interval per agent at the fixed
+    rates (:func:`~pilco_agent.harness.metrics.ratio_ci`; the reference's final rate is a
+    property of the same seeds, so it gets none)."""
     final = curves[reference]["success_rate"][-1]
     lower = [r for r in RATIO_RATES if r < final - 1e-9]
-    return _ratio_table(interaction_ratio(curves, reference),
-                        *(interaction_ratio(curves, reference, rate=r) for r in lower))
+    sets = [interaction_ratio(curves, reference)]
+    for rate in lower:
+        ratios = interaction_ratio(curves, reference, rate=rate)
+        if runs_by_agent is not None:
+            for name, r in ratios.items():
+                if name == reference:    # its ratio is 1 by definition
+                    continue
+                r["ci"] = ratio_ci(runs_by_agent.get(name, []),
+                                   runs_by_agent.get(reference, []), rate)
+        sets.append(ratios)
+    return _ratio_table(*sets)
 
 
 def _ratio_table(*ratio_sets) -> str:
-    """One row per agent and target rate (:func:`interaction_ratio` results, one per rate)."""
+    """One row per agent and target rate (:func:`interaction_ratio` results, one per rate; an
+    entry's ``"ci"``, if any, is the ratio's bootstrap interval, ``∞`` for an end at which the
+    agent does not reach the rate)."""
     rows = ["| agent | target success rate | interaction to reach it | ratio to GP "
-            "| best success rate reached |", "|---|---|---|---|---|"]
+            "| best success rate reached | ratio 95% CI (seeds resampled) |",
+            "|---|---|---|---|---|---|"]
     for name, r in ((n, r) for ratios in ratio_sets for n, r in ratios.items()):
         if r["seconds"] is not None:
             reach, ratio = f"{r['seconds']:.1f} s", fmt(r["ratio"], ".1f")
@@ -313,8 +344,11 @@ def _ratio_table(*ratio_sets) -> str:
             reach = (f"not reached in {r['max_seconds']:.0f} s" if r.get("max_seconds")
                      else "not reached")
             ratio = f"> {r['ratio_above']:.0f}" if r.get("ratio_above") else "-"
+        ci = r.get("ci") or (None, None)
+        ci_text = "-" if ci[0] is None or math.isnan(ci[0]) else "[" + ", ".join(
+            "∞" if math.isinf(v) else f"{v:.1f}" for v in ci) + "]"
         rows.append(f"| {name} | {fmt(r['target_rate'])} | {reach} | {ratio} | "
-                    f"{fmt(r.get('best_rate'))} |")
+                    f"{fmt(r.get('best_rate'))} | {ci_text} |")
     return "\n".join(rows)
 
 
@@ -345,8 +379,13 @@ def _report(t41, t42, ratio_md, files, exp, P, runs, missing=None) -> str:
         f"{seeds[0]}..{seeds[-1]} ({len(seeds)} per agent"
         + "".join(f"; {a.label}: {len(a.seeds)}" for a in exp.agents if a.seeds is not None)
         + f"); PILCO P = {P} iterations; "
-        f"{exp.eval_episodes} seeded evaluation episodes (seed {exp.eval_seed}) after every "
-        f"PILCO trial and every {exp.eval_every} SB3 steps. Raw records: `results.jsonl`."), "",
+        f"{exp.eval_episodes} seeded evaluation episodes (seed {exp.eval_seed}) "
+        + (f"after every PILCO trial and every {exp.eval_every} SB3 steps"
+           if exp.eval_every is not None else
+           "for every agent at the same interaction times: one point per trial (4 s) up to "
+           f"{exp.eval_grid['fine_seconds']:g} s, then every "
+           f"{exp.eval_grid['coarse_seconds']:g} s (rounded up to whole trials)")
+        + ". Raw records: `results.jsonl`."), "",
         ("Definitions (`pilco_agent.metrics`, `pilco_agent.harness.metrics`): an episode is a "
         "success when the tip stays within 0.2 m of upright for the whole last second; the "
         "completion time is the first time after which it stays there; J is the sum of the "
@@ -370,7 +409,9 @@ def _report(t41, t42, ratio_md, files, exp, P, runs, missing=None) -> str:
         "lower rates 0.9 and 0.5 when the GP's final rate is above them (from the learning "
         "curves over seeds: the mean over runs of each run's latest evaluation; an agent that "
         "never reaches a rate gets a lower bound on its ratio, from the longest interaction it was "
-        "evaluated at):"), "", ratio_md, "",
+        "evaluated at). At the fixed rates, a 95% percentile bootstrap interval of the ratio, "
+        "the seeds of each agent resampled independently (∞: in some resamples the agent "
+        "does not reach the rate):"), "", ratio_md, "",
         "## Figures", "",
         "log det Σ is the sum of the log latent predictive variances at a point input (exact "
         "for GP and PBP, whose outputs are independent given a point input; an upper bound for "
