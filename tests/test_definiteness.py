@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from pilco_agent.costs import SaturatingCost
+from pilco_agent.models.base import DynamicsModel
 from pilco_agent.policies import LinearPolicy
 from pilco_agent.registry import build
 from pilco_agent.rollout import StateLayout, expected_return, maths, optimize_policy, rollout
@@ -96,3 +97,79 @@ def test_nearly_certain_rollout_gradient_and_search_stay_finite_and_psd(fitted, 
     assert np.isfinite(res.value) and np.all(np.isfinite(policy.get_params()))
     after = rollout(model, policy, cost, m0, S0, 30, layout)
     assert min(np.linalg.eigvalsh(S).min() for S in after.covs[1:]) >= 0
+
+
+class Contracting(DynamicsModel):
+    """A model that predicts every state to collapse onto a point: ``Delta = -x`` exactly
+    (inputs ``[x1, x2, u]``), so ``S' = S + S_D + C + C^T = 0`` up to round-off. The CP study's
+    failure in its purest form: a propagation that makes the state more certain than the
+    measurement noise allows."""
+
+    name = "contracting"
+
+    def __init__(self, noise_variance):
+        super().__init__()
+        self._noise = np.asarray(noise_variance, float)
+
+    is_fitted = True
+    input_dim = 3
+    output_dim = 2
+
+    def fit(self, X, Y, rng=None):
+        return self
+
+    def predict(self, X, include_noise=False):
+        X = np.asarray(X, float)
+        return -X[:, :2], np.zeros((len(X), 2))
+
+    def predict_moments(self, m, S):
+        return -m[:2], S[:2, :2], -S[:, :2]
+
+    def get_config(self):
+        return {}
+
+    def get_arrays(self):
+        return {}
+
+    @classmethod
+    def from_saved(cls, config, arrays):
+        return cls(np.zeros(2))
+
+    @property
+    def noise_variance(self):
+        return self._noise
+
+
+def contracting_parts():
+    layout = StateLayout.default(2, 1, [])
+    policy = LinearPolicy(2, 1, 2.0)
+    policy.set_params(np.zeros(policy.n_params))
+    cost = SaturatingCost(target=[0.0, 0.0], width=0.5)
+    return layout, policy, cost
+
+
+def test_a_collapsing_prediction_is_held_at_the_noise_floor():
+    layout, policy, cost = contracting_parts()
+    model = Contracting([1e-4, 4e-4])
+    m0, S0 = np.array([0.3, -0.2]), np.diag([0.05, 0.02])
+    traj = rollout(model, policy, cost, m0, S0, 20, layout)
+    for S in traj.covs[1:]:
+        np.testing.assert_allclose(S, np.diag([5e-5, 2e-4]), rtol=1e-6, atol=1e-12)  # solve jitter
+    J, g = autograd.value_and_grad(expected_return)(policy.get_params(), model, policy, cost,
+                                                    m0, S0, 20, layout)
+    assert np.isfinite(J) and np.all(np.isfinite(g))
+
+
+def test_without_the_floor_the_collapsing_prediction_loses_definiteness():
+    """The protection's own check: the same rollout with no measurement noise (no floor) gives
+    a predicted state that is not positive definite (the error names it, or its smallest
+    eigenvalue is at round-off level), so the test above fails if the floor is removed."""
+    layout, policy, cost = contracting_parts()
+    model = Contracting([0.0, 0.0])
+    m0, S0 = np.array([0.3, -0.2]), np.diag([0.05, 0.02])
+    try:
+        traj = rollout(model, policy, cost, m0, S0, 20, layout)
+    except (ValueError, np.linalg.LinAlgError):
+        return
+    lam = min(np.linalg.eigvalsh(S).min() for S in traj.covs[1:])
+    assert lam <= 1e-15
