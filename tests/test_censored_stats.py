@@ -55,7 +55,7 @@ def test_all_censored_is_later_than_the_budget():
     assert km["median"] is None and km["q25"] is None and km["q75"] is None
     assert km["budget"] == 44.0
     assert km_median([44.0, 40.0], [False, False]) == math.inf
-    assert km_cell({**km, "median_ci": [math.inf, math.inf]}) == ">44 [>44, >44] (>44->44)"
+    assert km_cell({**km, "median_ci": [math.inf, math.inf]}) == ">44 [>44, >44] (>44–>44)"
     assert km_cell(None) == "not measured"
 
 
@@ -142,6 +142,7 @@ def test_aggregate_keeps_failures_in_the_km_median():
     lo, hi = agg["success_rate_ci"]
     assert lo < 4 / 6 < hi
     assert aggregate(runs)["a"] == agg                       # reproducible tables
+    assert aggregate(runs[::-1])["a"] == agg                 # in any order of the records
     # J: a mean with an interval over the runs that have a final J
     assert agg["J_mean_ci"] == [20.0, 20.0]
 
@@ -153,7 +154,7 @@ def test_ratio_ci_contains_the_ratio_and_resamples_each_agent():
     lo, hi = ratio_ci(slow, ref, 0.5)
     # the point estimate: sac reaches 0.6 at 1000 s, gp 0.8 at 8 s
     assert lo <= 1000.0 / 8.0 <= hi and lo > 1.0
-    assert ratio_ci(slow, ref, 0.5) == (lo, hi)
+    assert ratio_ci(slow, ref, 0.5) == (lo, hi) == ratio_ci(slow[::-1], ref[::-1], 0.5)
     # a resample without the failed seed reaches 0.9; one with it does not (+inf)
     assert ratio_ci(slow, ref, 0.9)[1] == math.inf
     never = [_run("td3", i, None, budget=2000.0, pilco=False) for i in range(3)]
@@ -169,7 +170,7 @@ def test_tables_show_the_censored_statistics(tmp_path):
     assert "KM median s to first success [95% CI] (IQR), learned from" in text
     assert CENSORED_LEGEND in text
     sac = next(r for r in text.splitlines() if r.startswith("| sac |"))
-    assert ">2000 [>2000, >2000] (>2000->2000)" in sac and "| 0.00 [0.00, 0.00] |" in sac
+    assert ">2000 [>2000, >2000] (>2000–>2000)" in sac and "| 0.00 [0.00, 0.00] |" in sac
 
 
 # ------------------------------------------------------------------------- the grid

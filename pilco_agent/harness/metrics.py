@@ -295,8 +295,8 @@ def ratio_ci(runs: list[dict], reference_runs: list[dict], rate: float, **kw):
     (:func:`bootstrap_ci`). A resample in which the agent never reaches the rate has ratio
     ``+inf``; one in which the reference does not either is undefined (``NaN``), and so is the
     interval then. ``(None, None)`` for fewer than two runs of either."""
-    runs = [r for r in runs if success_measured(r)]
-    ref = [r for r in reference_runs if success_measured(r)]
+    runs = _by_seed(r for r in runs if success_measured(r))
+    ref = _by_seed(r for r in reference_runs if success_measured(r))
     if len(runs) < 2 or len(ref) < 2:
         return None, None
     times = sorted({ev["interaction_seconds"] for r in runs + ref for ev in r["evaluations"]})
@@ -332,7 +332,7 @@ def aggregate(runs: list[dict], threshold: float = SUCCESS_THRESHOLD) -> dict:
     measured)."""
     out = {}
     for agent in sorted({r["agent"] for r in runs}, key=_agent_order):
-        mine = [r for r in runs if r["agent"] == agent]
+        mine = _by_seed(r for r in runs if r["agent"] == agent)
         rs = [run_summary(r, threshold) for r in mine]
         measured = [s for s in rs if s["success_measured"]]
         # a run without any evaluation (it failed before the first) counts as a failure
@@ -361,6 +361,12 @@ def aggregate(runs: list[dict], threshold: float = SUCCESS_THRESHOLD) -> dict:
                 for c in CONVENTIONS} if measured else None,
         }
     return out
+
+
+def _by_seed(runs) -> list[dict]:
+    """Runs in seed order (then key): the bootstrap resamples positions, so the intervals do
+    not depend on the order the records were read in."""
+    return sorted(runs, key=lambda r: (int(r["seed"]), str(r.get("key", ""))))
 
 
 def _agent_order(name: str):
@@ -429,7 +435,7 @@ def interaction_ratio(curves: dict, reference: str, rate: float | None = None) -
 CENSORED_LEGEND = (
     f"Success rate and mean final J with [{CI_LEVEL:.0%} CI]: percentile bootstrap over seeds "
     f"({N_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}). Interaction to the first successful "
-    "evaluation: Kaplan-Meier median [its bootstrap CI] (IQR: q25-q75) over *all* runs, a run "
+    "evaluation: Kaplan-Meier median [its bootstrap CI] (IQR: q25–q75) over *all* runs, a run "
     "that never succeeded (or ended with an error) censored at its last evaluation (its "
     "budget; 0 if it had none); '>B' = not reached within the longest run's B s. 'learned "
     "from': the data the successful policy was trained on; 'with trial': plus its own trial "
@@ -455,7 +461,7 @@ def ci_cell(point, ci, spec: str = ".2f", none: str = "-") -> str:
 
 def km_cell(km: dict | None, spec: str = ".1f", none: str = "not measured") -> str:
     """A :func:`aggregate` ``time_to_first_success`` entry -> ``median [CI low, high]
-    (q25-q75)``, unreached quantiles and interval ends as ``>budget``."""
+    (q25–q75)``, unreached quantiles and interval ends as ``>budget``."""
     if km is None:
         return none
     if km["n"] == 0:
@@ -464,7 +470,7 @@ def km_cell(km: dict | None, spec: str = ".1f", none: str = "not measured") -> s
     lo, hi = km.get("median_ci") or (None, None)
     ci = "" if lo is None else f" [{_fmt_time(lo, b, spec)}, {_fmt_time(hi, b, spec)}]"
     return (f"{_fmt_time(km['median'], b, spec)}{ci} "
-            f"({_fmt_time(km['q25'], b, spec)}-{_fmt_time(km['q75'], b, spec)})")
+            f"({_fmt_time(km['q25'], b, spec)}–{_fmt_time(km['q75'], b, spec)})")
 
 
 def fmt(x, spec: str = ".2f", none: str = "-") -> str:
