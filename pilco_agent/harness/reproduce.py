@@ -183,11 +183,10 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
         return p
 
     pilco_labels = [a.label for a in exp.agents if is_pilco(a.kind)]
-    sb3_labels = [a.label for a in exp.agents if not is_pilco(a.kind)]
     by_agent = {a.label: [r for r in runs if r["agent"] == a.label] for a in exp.agents}
 
-    # ---- table 4.1
-    t41 = _table_4_1(by_agent, pilco_labels, P)
+    # ---- the tables (written after the figures, as before)
+    t41, t42, ratio_md, agg = tables(runs, exp, P)
     with open(path("table_4_1.md"), "w") as fh:
         fh.write(t41 + "\n")
 
@@ -240,12 +239,6 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
     for name, draw in _iter_bar(figs, "figures", progress):
         draw(path(name))
 
-    # ---- table 4.2 and the interaction ratios
-    agg = aggregate(runs)
-    t42 = _table_4_2(agg, exp, pilco_labels, sb3_labels, P)
-    ratio_md = ""
-    if "gp" in curves:
-        ratio_md = _ratio_md(curves, runs_by_agent=by_agent)
     with open(path("table_4_2.md"), "w") as fh:
         fh.write(t42 + "\n\n" + ratio_md + "\n")
 
@@ -253,6 +246,22 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
     with open(path("report.md"), "w") as fh:
         fh.write(report)
     return {"files": files, "aggregate": agg, "runs": runs}
+
+
+def tables(runs, exp, iterations) -> tuple[str, str, str, dict]:
+    """``(table 4.1, table 4.2, ratio table, aggregate)`` (markdown strings and the
+    :func:`~pilco_agent.harness.metrics.aggregate` dict) from finished run records, exactly as
+    :func:`write_outputs` writes them; no figures (tests recompute the committed tables)."""
+    P = int(iterations)
+    pilco_labels = [a.label for a in exp.agents if is_pilco(a.kind)]
+    sb3_labels = [a.label for a in exp.agents if not is_pilco(a.kind)]
+    by_agent = {a.label: [r for r in runs if r["agent"] == a.label] for a in exp.agents}
+    t41 = _table_4_1(by_agent, pilco_labels, P)
+    agg = aggregate(runs)
+    t42 = _table_4_2(agg, exp, pilco_labels, sb3_labels, P)
+    curves = {a: learning_curve(rs) for a, rs in by_agent.items() if rs}
+    ratio_md = _ratio_md(curves, runs_by_agent=by_agent) if "gp" in curves else ""
+    return t41, t42, ratio_md, agg
 
 
 def _table_4_1(by_agent, labels, P) -> str:
