@@ -11,8 +11,16 @@ GEMMs over ``Q``; untraced calls keep nothing. First order only (no Hessians thr
 reference supports those). At the pendulum size (N = 300, D = 4, E = 2) value + gradient take
 about 2.4 ms against 17 ms for autograd's trace of the reference
 (``benchmarks/bench_gp_moments.py``).
+
+At small ``N`` (the policy's 10-20 bases, a GP on the first trials) the cost is the number of
+numpy calls, not their size: the per-``(E, D)`` constants are built once
+(:func:`_pair_constants`), the two ``[E + P, D, D]`` stacks of small matrices are inverted by one
+call, and sums over output pairs are small matrix products instead of ``np.add.at``.
 """
 from __future__ import annotations
+
+from functools import cache
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,59 +30,94 @@ from pilco_agent.models.gp.maths import output_pairs
 __all__ = ["se_backward", "se_forward", "se_moments"]
 
 
+class _Pairs(NamedTuple):
+    """Constants of ``E`` outputs and ``D`` inputs (read-only arrays)."""
+
+    ia: np.ndarray          # [P] first output of each pair a <= b (output_pairs)
+    ib: np.ndarray          # [P] second output
+    is_diag: np.ndarray     # [P] bool, a == b
+    diag_pos: np.ndarray    # [E] pair index of (a, a)
+    scatter: np.ndarray     # [E*E, P] pair values -> symmetric [E, E] (row-major)
+    eye: np.ndarray         # [D, D]
+    Ta: np.ndarray          # [E, P] 0/1, Ta[e, p] = [ia_p = e]: sum over pairs by first output
+    Tb: np.ndarray          # [E, P] the same for ib
+
+
+@cache
+def _pair_constants(E: int, D: int) -> _Pairs:
+    ia, ib, is_diag, diag_pos, scatter = output_pairs(E)
+    outputs = np.arange(E)[:, None]
+    consts = (np.eye(D), (outputs == ia).astype(float), (outputs == ib).astype(float))
+    for arr in consts:
+        arr.setflags(write=False)
+    return _Pairs(ia, ib, is_diag, diag_pos, scatter, *consts)
+
+
+def _by_output(T, Xp):
+    """``sum_p T[e, p] Xp[p]`` for pair-indexed ``Xp [P, ...]`` -> ``[E, ...]`` (one GEMM)."""
+    P = Xp.shape[0]
+    return (T @ Xp.reshape(P, -1)).reshape((T.shape[0],) + Xp.shape[1:])
+
+
 def se_forward(m, S, X, beta, ell, sf2, iK, keep=False):
     """Numpy forward pass; returns ``(M, V, C, cache)`` (``cache`` only with ``keep``)."""
     E, D = ell.shape
     N = X.shape[0]
-    ia, ib, _, diag_pos, scatter = output_pairs(E)
-    eye = np.eye(D)
+    c = _pair_constants(E, D)
+    ia, ib, eye = c.ia, c.ib, c.eye
+    P = ia.size
     S = 0.5 * (S + S.T)
     inp = X - m
     iL = 1.0 / ell
+    iL2 = iL * iL
+    # the small matrices of both parts, inverted together: B_a = I + iL_a S iL_a ([E]) and
+    # I + D_ab S D_ab ([P], D_ab = diag(dab))
+    dab = np.sqrt(iL2[ia] + iL2[ib])
+    dd = dab[:, :, None] * dab[:, None, :]
+    Bs = np.concatenate([S * iL[:, :, None] * iL[:, None, :], S * dd]) + eye   # [E + P, D, D]
+    iBs = np.linalg.inv(Bs)
+    logdets = np.linalg.slogdet(Bs)[1]
     # mean and input-output covariance
-    B = S[None] * iL[:, :, None] * iL[:, None, :] + eye
-    Psi = iL[:, :, None] * np.linalg.inv(B) * iL[:, None, :]    # (S + Lambda_a)^-1
-    logdetB = np.linalg.slogdet(B)[1]
+    Psi = iL[:, :, None] * iBs[:E] * iL[:, None, :]              # (S + Lambda_a)^-1
     inpPsi = inp @ Psi                                           # [E, N, D]
-    q = sf2[:, None] * np.exp(-0.5 * logdetB[:, None] - 0.5 * np.einsum("enf,nf->en", inpPsi, inp))
+    q = sf2[:, None] * np.exp(-0.5 * logdets[:E, None] - 0.5 * np.einsum("enf,nf->en", inpPsi, inp))
     bq = beta * q
     M = bq.sum(axis=1)
     r = bq @ inp                                                 # nu^T bq_a, [E, D]
     y = np.einsum("edf,ef->ed", Psi, r)                          # Psi_a r_a
     C = S @ y.T
     # covariance, pairs a <= b
-    dab = np.sqrt(iL[ia] ** 2 + iL[ib] ** 2)
-    dd = dab[:, :, None] * dab[:, None, :]
-    Ssym = S[None] * dd + eye                                    # I + D S D
-    A = np.linalg.inv(Ssym)
+    A = iBs[E:]                                                  # (I + D S D)^-1
     Pm = (eye - A) / dd                                          # R^-1 S
-    logdetR = np.linalg.slogdet(Ssym)[1]
-    U = inp[None] * iL[:, None, :] ** 2                          # Lambda_a^-1 nu, [E, N, D]
+    U = inp * iL2[:, None, :]                                    # Lambda_a^-1 nu, [E, N, D]
     logk = np.log(sf2)[:, None] - 0.5 * np.einsum("end,nd->en", U, inp)
     Ua, Ub = U[ia], U[ib]
     UaP = Ua @ Pm                                                # [P, N, D]
     UbP = Ub @ Pm
-    ha = logk[ia] + 0.5 * np.einsum("pnd,pnd->pn", UaP, Ua) - 0.5 * logdetR[:, None]
+    ha = logk[ia] + 0.5 * np.einsum("pnd,pnd->pn", UaP, Ua) - 0.5 * logdets[E:, None]
     hb = logk[ib] + 0.5 * np.einsum("pnd,pnd->pn", UbP, Ub)
     # one GEMM for the whole exponent: [UaP, ha, 1] [Ub, 1, hb]^T (the right factor built
     # transposed and contiguous: OpenBLAS is faster on it than on a transposed view)
-    left = np.concatenate([UaP, ha[:, :, None], np.ones((ia.size, N, 1))], axis=2)
-    right_t = np.concatenate([Ub.transpose(0, 2, 1), np.ones((ia.size, 1, N)), hb[:, None, :]],
+    ones = np.ones((P, N, 1))
+    left = np.concatenate([UaP, ha[:, :, None], ones], axis=2)
+    right_t = np.concatenate([Ub.transpose(0, 2, 1), ones.transpose(0, 2, 1), hb[:, None, :]],
                              axis=1)
     Q = left @ right_t
     np.exp(Q, out=Q)                                             # [P, N, N]
-    Qbb = (Q @ beta[ib][:, :, None])[:, :, 0]                    # Q_ab beta_b, [P, N]
-    vals = np.einsum("pn,pn->p", beta[ia], Qbb) - M[ia] * M[ib]
+    ba, bb = beta[ia], beta[ib]
+    Qbb = (Q @ bb[:, :, None])[:, :, 0]                          # Q_ab beta_b, [P, N]
+    vals = np.einsum("pn,pn->p", ba, Qbb) - M[ia] * M[ib]
     if iK is not None:
         # tr(iK_a Q_aa) as one dot product per output (no copy of Q's diagonal pairs)
-        vals[diag_pos] += sf2 - np.array([np.dot(iK[e].ravel(), Q[p].ravel())
-                                          for e, p in enumerate(diag_pos)])
-    V = (scatter @ vals).reshape(E, E)
+        vals[c.diag_pos] += sf2 - np.array([np.dot(iK[e].ravel(), Q[p].ravel())
+                                            for e, p in enumerate(c.diag_pos)])
+    V = (c.scatter @ vals).reshape(E, E)
     if not keep:
         return M, V, C, None
-    cache = {"S": S, "inp": inp, "iL": iL, "Psi": Psi, "inpPsi": inpPsi, "q": q, "bq": bq,
-             "r": r, "y": y, "dab": dab, "dd": dd, "A": A, "Pm": Pm, "U": U, "UaP": UaP,
-             "UbP": UbP, "Q": Q, "Qbb": Qbb, "M": M}
+    cache = {"S": S, "inp": inp, "iL": iL, "iL2": iL2, "Psi": Psi, "inpPsi": inpPsi, "q": q,
+             "bq": bq, "r": r, "y": y, "dab": dab, "dd": dd, "A": A, "Pm": Pm, "U": U,
+             "Ua": Ua, "Ub": Ub, "UaP": UaP, "UbP": UbP, "Q": Q, "ba": ba, "bb": bb,
+             "Qbb": Qbb, "M": M}
     return M, V, C, cache
 
 
@@ -85,38 +128,32 @@ def se_backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True, want_b
     ``W = g beta_a beta_b^T - [a = b] g iK_a`` is never formed).
     """
     E, D = ell.shape
-    ia, ib, is_diag, diag_pos, _ = output_pairs(E)
-    inp, iL, Psi, q, bq, M = c["inp"], c["iL"], c["Psi"], c["q"], c["bq"], c["M"]
+    k = _pair_constants(E, D)
+    diag_pos = k.diag_pos
+    inp, iL, iL2, Psi, q, bq, M = c["inp"], c["iL"], c["iL2"], c["Psi"], c["q"], c["bq"], c["M"]
     Q, U, Qbb = c["Q"], c["U"], c["Qbb"]
-    Sbar = np.zeros((D, D))
-    inpbar = np.zeros_like(inp)
-    ellbar = np.zeros_like(ell)
-    sf2bar = np.zeros_like(sf2)
-    betabar = np.zeros_like(beta)
+    Ua, Ub, UaP, UbP, Pm, ba, bb = c["Ua"], c["Ub"], c["UaP"], c["UbP"], c["Pm"], c["ba"], c["bb"]
     iKbar = None
 
     # ---- covariance part: pair weights g_p (V is symmetric, pair (a, b) feeds V_ab and V_ba)
     gV = np.asarray(gV)
-    gp = gV[ia, ib] + np.where(is_diag, 0.0, gV[ib, ia])        # [P]
+    gp = gV.ravel() @ k.scatter                                  # [P]: gV_ab + [a != b] gV_ba
     gM = gM - (gV + gV.T) @ M
-    ba, bb = beta[ia], beta[ib]
-    Ua, Ub, UaP, UbP, Pm = U[ia], U[ib], c["UaP"], c["UbP"], c["Pm"]
     # H = W o Q: row sums rs, column sums cs, H Ub and H^T UaP (two GEMMs over Q), each as
     # (thin^T @ Q or Q^T)^T: OpenBLAS runs these about 1.5-3x faster than Q @ thin
     QbUb = ((bb[:, None, :] * Ub.transpose(0, 2, 1)) @ Q.transpose(0, 2, 1)).transpose(0, 2, 1)
     QtaUaP = (np.concatenate([ba[:, None, :] * UaP.transpose(0, 2, 1), ba[:, None, :]], axis=1)
               @ Q).transpose(0, 2, 1)                            # [P, N, D + 1]
     Qta = QtaUaP[:, :, D]                                        # Q_ab^T beta_a, [P, N]
-    if want_beta:
-        np.add.at(betabar, ia, gp[:, None] * Qbb)
-        np.add.at(betabar, ib, gp[:, None] * Qta)
-    rs = gp[:, None] * ba * Qbb
-    cs = gp[:, None] * bb * Qta
+    gQbb, gQta = gp[:, None] * Qbb, gp[:, None] * Qta
+    rs = ba * gQbb
+    cs = bb * gQta
     HUb = (gp[:, None, None] * ba[:, :, None]) * QbUb
     HtUaP = (gp[:, None, None] * bb[:, :, None]) * QtaUaP[:, :, :D]
+    sf2bar = 0.0
     if iK is not None:
         gd = gp[diag_pos]
-        sf2bar += gd
+        sf2bar = gd
         iKQ = np.empty_like(iK)                                  # [E, N, N], symmetric
         for e, p in enumerate(diag_pos):
             np.multiply(iK[e], Q[p], out=iKQ[e])
@@ -132,54 +169,48 @@ def se_backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True, want_b
         if want_iK:
             iKbar = -gd[:, None, None] * Q[diag_pos]
     ldbar = -0.5 * rs.sum(axis=1)                                # d/d logdet(I + D S D)
-    Pbar = (0.5 * np.einsum("pn,pnd,pnf->pdf", rs, Ua, Ua)
-            + 0.5 * np.einsum("pn,pnd,pnf->pdf", cs, Ub, Ub)
-            + Ua.transpose(0, 2, 1) @ HUb)
+    Pbar = (Ua.transpose(0, 2, 1) @ (0.5 * rs[:, :, None] * Ua + HUb)
+            + (0.5 * cs[:, :, None] * Ub).transpose(0, 2, 1) @ Ub)
     Pbar = 0.5 * (Pbar + Pbar.transpose(0, 2, 1))
-    Ubar = np.zeros_like(U)
-    np.add.at(Ubar, ia, rs[:, :, None] * UaP + HUb @ Pm)
-    np.add.at(Ubar, ib, cs[:, :, None] * UbP + HtUaP)
-    logkbar = np.zeros((E, inp.shape[0]))
-    np.add.at(logkbar, ia, rs)
-    np.add.at(logkbar, ib, cs)
+    Ubar = (_by_output(k.Ta, rs[:, :, None] * UaP + HUb @ Pm)
+            + _by_output(k.Tb, cs[:, :, None] * UbP + HtUaP))   # [E, N, D]
+    logkbar = k.Ta @ rs + k.Tb @ cs                              # [E, N]
     # U = nu * iL^2, logk = log sf2 - 1/2 sum nu^2 iL^2
-    iL2 = iL ** 2
-    inpbar += np.einsum("end,ed->nd", Ubar, iL2)
-    ellbar += -2.0 * iL ** 3 * np.einsum("end,nd->ed", Ubar, inp)
-    sf2bar += logkbar.sum(axis=1) / sf2
-    inpbar -= np.einsum("en,end->nd", logkbar, U)
-    ellbar += iL ** 3 * (logkbar @ (inp ** 2))
+    inpbar = np.einsum("end,ed->nd", Ubar, iL2) - inp * (logkbar.T @ iL2)
+    sf2bar = sf2bar + logkbar.sum(axis=1) / sf2
     # Pm = (Lambda_ab + S^-1)^-1 and logdet(I + D S D), D = diag(dab)
     dab, A = c["dab"], c["A"]
     F = dab[:, :, None] * A / dab[:, None, :]                    # D A D^-1 = R^-T
-    Sbar += np.einsum("pde,pef,pgf->dg", F, Pbar, F)
-    Sbar += np.einsum("p,pde->de", ldbar, c["dd"] * A)
+    Sbar = (F @ Pbar @ F.transpose(0, 2, 1) + ldbar[:, None, None] * (c["dd"] * A)).sum(axis=0)
     PPP = Pm @ Pbar @ Pm
-    lambar = -np.einsum("pdd->pd", PPP) + ldbar[:, None] * np.einsum("pdd->pd", Pm)  # [P, D]
-    np.add.at(ellbar, ia, -2.0 * lambar * iL[ia] ** 3)
-    np.add.at(ellbar, ib, -2.0 * lambar * iL[ib] ** 3)
+    lambar = -np.diagonal(PPP, axis1=1, axis2=2) + ldbar[:, None] * np.diagonal(Pm, axis1=1,
+                                                                                axis2=2)
+    # d/d iL: from U and logk, and from lam_ab = iL_a^2 + iL_b^2 (lambar [P, D])
+    iLbar3 = (logkbar @ (inp * inp) - 2.0 * np.einsum("end,nd->ed", Ubar, inp)
+              - 2.0 * ((k.Ta + k.Tb) @ lambar))                  # d/d ell = iL^3 * this
 
     # ---- mean and input-output covariance
-    Sw = S @ gC                                                  # [D, E]  (ybar_a = S gC_a)
     Sbar += gC @ c["y"]
-    ybar = Sw.T                                                  # [E, D]
+    ybar = (S @ gC).T                                            # [E, D]  (ybar_a = S gC_a)
     Psibar = ybar[:, :, None] * c["r"][:, None, :]               # from y_a = Psi_a r_a
-    rbar = np.einsum("edf,ed->ef", Psi, ybar)                    # Psi sym
+    rbar = (Psi @ ybar[:, :, None])[:, :, 0]                     # Psi sym
     inpbar += bq.T @ rbar
     bqbar = rbar @ inp.T + gM[:, None]                           # [E, N]
+    betabar = None
     if want_beta:
-        betabar += bqbar * q
+        betabar = k.Ta @ gQbb + k.Tb @ gQta + bqbar * q
     h = bqbar * bq                                               # d/d log q
-    sf2bar += h.sum(axis=1) / sf2
-    ldBbar = -0.5 * h.sum(axis=1)
-    Psibar -= 0.5 * np.einsum("en,nd,nf->edf", h, inp, inp)
+    hs = h.sum(axis=1)
+    sf2bar = sf2bar + hs / sf2
+    ldBbar = -0.5 * hs
+    Psibar -= 0.5 * ((inp.T * h[:, None, :]) @ inp)
     inpbar -= np.einsum("en,end->nd", h, c["inpPsi"])
     Psibar = 0.5 * (Psibar + Psibar.transpose(0, 2, 1))
     G = Psi @ Psibar @ Psi
-    Sbar -= G.sum(axis=0)
-    Sbar += np.einsum("e,edf->df", ldBbar, Psi)
-    Lbar = -np.einsum("edd->ed", G) + ldBbar[:, None] * (np.einsum("edd->ed", Psi) - iL2)
-    ellbar += 2.0 * ell * Lbar
+    Sbar += (ldBbar[:, None, None] * Psi - G).sum(axis=0)
+    Lbar = (-np.diagonal(G, axis1=1, axis2=2)
+            + ldBbar[:, None] * (np.diagonal(Psi, axis1=1, axis2=2) - iL2))
+    ellbar = iL2 * iL * iLbar3 + 2.0 * ell * Lbar
 
     Sbar = 0.5 * (Sbar + Sbar.T)
     mbar = -inpbar.sum(axis=0)
