@@ -11,9 +11,8 @@ from __future__ import annotations
 import threading
 from math import prod
 
-import autograd.numpy as anp
 import numpy as np
-from autograd.extend import defvjp_argnums, primitive
+from autograd.extend import defvjp, defvjp_argnums, primitive
 
 
 def is_traced(*values) -> bool:
@@ -22,17 +21,29 @@ def is_traced(*values) -> bool:
 
 
 def _offsets(shapes):
-    ends = np.cumsum([prod(s) for s in shapes])
-    return list(zip([0, *ends[:-1]], ends, strict=False))
+    """``[(start, end)]`` of each shape's entries in the flat output."""
+    spans, start = [], 0
+    for s in shapes:
+        spans.append((start, start + prod(s)))
+        start += prod(s)
+    return spans
 
 
+@primitive
 def _piece(out, a, b, shape):
-    """``out[a:b]`` as an array of ``shape``, recording as few graph nodes as possible."""
-    if shape == ():
-        return out[a]
-    if len(shape) == 1:
-        return out[a:b]
-    return anp.reshape(out[a:b], shape)
+    """``out[a:b]`` as an array of ``shape`` (``()``: a scalar): one graph node per output."""
+    return out[a] if shape == () else out[a:b].reshape(shape)
+
+
+def _piece_vjp(ans, out, a, b, shape):
+    def vjp(g):
+        full = np.zeros(out.shape)
+        full[a:b] = np.ravel(g)
+        return full
+    return vjp
+
+
+defvjp(_piece, _piece_vjp)
 
 
 def fused_primitive(kernel, reverse, out_shapes):
