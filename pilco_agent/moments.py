@@ -41,9 +41,10 @@ from pilco_agent.autodiff import fused_primitive, is_traced
 def _trig_terms(m, S):
     """The four pairwise terms ``e- cos m-, e+ cos m+, e+ sin m+, e- sin m-`` [K, K] and the
     single means ``Es, Ec`` [K] (``e+- = exp(-Var[a_i +- a_j] / 2)``, ``m+- = m_i +- m_j``)."""
-    d = np.diag(S)
-    e_minus = np.exp(-0.5 * (d[:, None] + d[None, :] - 2 * S))
-    e_plus = np.exp(-0.5 * (d[:, None] + d[None, :] + 2 * S))
+    d = S.diagonal()
+    dd = d[:, None] + d[None, :]
+    e_minus = np.exp(-0.5 * (dd - 2 * S))
+    e_plus = np.exp(-0.5 * (dd + 2 * S))
     m_minus = m[:, None] - m[None, :]
     m_plus = m[:, None] + m[None, :]
     A = e_minus * np.cos(m_minus)
@@ -62,20 +63,26 @@ def _trig_backward(terms, gEs, gEc, gCss=None, gCcc=None, gCsc=None):
     zero = np.zeros((K, K))
     gCss = zero if gCss is None else gCss
     gCcc = zero if gCcc is None else gCcc
-    gCsc = zero if gCsc is None else gCsc
-    gEs = gEs - (gCss + gCss.T) @ Es - gCsc @ Ec
-    gEc = gEc - (gCcc + gCcc.T) @ Ec - gCsc.T @ Es
+    gEs = gEs - (gCss + gCss.T) @ Es
+    gEc = gEc - (gCcc + gCcc.T) @ Ec
     gA, gB = 0.5 * (gCss + gCcc), 0.5 * (gCcc - gCss)
-    gCp = gDm = 0.5 * gCsc
-    gv_minus = -0.5 * (gA * A + gDm * Dm)
-    gv_plus = -0.5 * (gB * B + gCp * Cp)
-    gm_minus = -gA * Dm + gDm * A
-    gm_plus = -gB * Cp + gCp * B
-    gd = (gv_minus.sum(1) + gv_minus.sum(0) + gv_plus.sum(1) + gv_plus.sum(0)
-          - 0.5 * (gEs * Es + gEc * Ec))
-    gm = (gm_minus.sum(1) - gm_minus.sum(0) + gm_plus.sum(1) + gm_plus.sum(0)
-          + gEs * Ec - gEc * Es)
-    gS = 2 * (gv_plus - gv_minus) + np.diag(gd)
+    gv_minus = -0.5 * (gA * A)
+    gv_plus = -0.5 * (gB * B)
+    gm_minus = -gA * Dm
+    gm_plus = -gB * Cp
+    if gCsc is not None:                            # the sin-cos terms (zero without)
+        gEs = gEs - gCsc @ Ec
+        gEc = gEc - gCsc.T @ Es
+        gCp = gDm = 0.5 * gCsc
+        gv_minus = gv_minus - 0.5 * (gDm * Dm)
+        gv_plus = gv_plus - 0.5 * (gCp * Cp)
+        gm_minus = gm_minus + gDm * A
+        gm_plus = gm_plus + gCp * B
+    gv = gv_minus + gv_plus                         # X.sum(0) = X.T.sum(1)
+    gd = (gv + gv.T).sum(1) - 0.5 * (gEs * Es + gEc * Ec)
+    gm = (gm_minus - gm_minus.T + gm_plus + gm_plus.T).sum(1) + gEs * Ec - gEc * Es
+    gS = 2 * (gv_plus - gv_minus)
+    gS.flat[::K + 1] += gd
     return gm, gS
 
 
@@ -125,7 +132,8 @@ def angle_features_forward(m, S, A):
     Returns ``(mz, Sz, Cxz, cache)``; ``cache`` feeds :func:`angle_features_backward`.
     """
     mA = m[A]
-    SA = S[A][:, A]
+    ix = np.ix_(A, A)
+    SA = S[ix]
     terms = _trig_terms(mA, SA)
     Es, Ec = terms[4], terms[5]
     Css, Ccc, Csc = _trig_covariances(terms)
@@ -137,13 +145,13 @@ def angle_features_forward(m, S, A):
     row_sin = np.concatenate([Cx_sin.T, Css, Csc], axis=1)
     row_cos = np.concatenate([Cx_cos.T, Csc.T, Ccc], axis=1)
     Sz = np.concatenate([Cxz, row_sin, row_cos], axis=0)
-    return mz, Sz, Cxz, (A, terms, SxA)
+    return mz, Sz, Cxz, (A, ix, terms, SxA)
 
 
 def angle_features_backward(cache, gmz, gSz, gCxz=None):
     """Reverse mode of :func:`angle_features_forward`: cotangents of ``(mz, Sz, Cxz)``
     (``gCxz`` may be ``None``) -> ``(gm [D], gS [D, D])``."""
-    A, terms, SxA = cache
+    A, ix, terms, SxA = cache
     D, K = SxA.shape
     Es, Ec = terms[4], terms[5]
     s, c = slice(D, D + K), slice(D + K, D + 2 * K)
@@ -155,14 +163,14 @@ def angle_features_backward(cache, gmz, gSz, gCxz=None):
         gS += gCxz[:, :D]
         gCx_sin = gCx_sin + gCxz[:, s]
         gCx_cos = gCx_cos + gCxz[:, c]
-    gEs = gmz[s] - np.sum(gCx_cos * SxA, axis=0)
-    gEc = gmz[c] + np.sum(gCx_sin * SxA, axis=0)
+    gEs = gmz[s] - (gCx_cos * SxA).sum(axis=0)
+    gEc = gmz[c] + (gCx_sin * SxA).sum(axis=0)
     gSxA = gCx_sin * Ec[None, :] - gCx_cos * Es[None, :]
     gmA, gSA = _trig_backward(terms, gEs, gEc, gSz[s, s], gSz[c, c], gSz[s, c] + gSz[c, s].T)
     if len(set(A)) == len(A):
         gS[:, A] += gSxA
         gm[A] += gmA
-        gS[np.ix_(A, A)] += gSA
+        gS[ix] += gSA
     else:                                           # repeated angle dimensions accumulate
         np.add.at(gS, (slice(None), A), gSxA)
         np.add.at(gm, A, gmA)
@@ -239,25 +247,26 @@ def squash_forward(mu, S, C_in, u_max):
     A, B, Es = terms[0], terms[1], terms[4]
     Css = 0.5 * (A - B) - np.outer(Es, Es)
     M = u_max * Es
-    V = Css * np.outer(u_max, u_max)
-    e = np.exp(-np.diag(S) / 2)
+    uu = np.outer(u_max, u_max)
+    V = Css * uu
+    e = np.exp(-S.diagonal() / 2)
     gain = u_max * e * np.cos(mu)
-    return M, V, C_in * gain[None, :], (terms, mu, e, gain, C_in, u_max)
+    return M, V, C_in * gain[None, :], (terms, mu, e, gain, C_in, u_max, uu)
 
 
 def squash_backward(cache, gM, gV, gC):
     """Reverse mode of :func:`squash_forward` -> ``(gmu, gS, gC_in)`` (``None`` cotangents
     are zeros)."""
-    terms, mu, e, gain, C_in, u_max = cache
+    terms, mu, e, gain, C_in, u_max, uu = cache
     U = mu.shape[0]
     gEs = np.zeros(U) if gM is None else u_max * gM
-    gCss = None if gV is None else gV * np.outer(u_max, u_max)
+    gCss = None if gV is None else gV * uu
     gmu, gS = _trig_backward(terms, gEs, np.zeros(U), gCss)
     if gC is None:
         return gmu, gS, None
-    ggain = np.sum(gC * C_in, axis=0)
+    ggain = (gC * C_in).sum(axis=0)
     gmu = gmu - ggain * u_max * e * np.sin(mu)
-    gS[np.diag_indices(U)] -= 0.5 * ggain * gain
+    gS.flat[::U + 1] -= 0.5 * ggain * gain
     return gmu, gS, gC * gain[None, :]
 
 
