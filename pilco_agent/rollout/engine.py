@@ -152,8 +152,9 @@ def _solve_jittered(A, B):
     """:func:`~pilco_agent.rollout.maths.solve_psd` in numpy; also the jittered matrix for the
     backward pass."""
     n = A.shape[0]
-    scale = np.trace(A) / n + 1e-300
-    Aj = A + SOLVE_JITTER * scale * np.eye(n)
+    scale = A.trace() / n + 1e-300
+    Aj = A.copy()
+    Aj.flat[::n + 1] += SOLVE_JITTER * scale                # A + j scale I
     return np.linalg.solve(Aj, B), Aj
 
 
@@ -163,8 +164,8 @@ def _solve_jittered_backward(Aj, X, gX):
     n = Aj.shape[0]
     gB = np.linalg.solve(Aj.T, gX)
     gAj = -gB @ X.T
-    gA = gAj + (SOLVE_JITTER / n) * np.trace(gAj) * np.eye(n)
-    return gA, gB
+    gAj.flat[::n + 1] += (SOLVE_JITTER / n) * gAj.trace()  # + d(jitter)/dA
+    return gAj, gB
 
 
 def _floor_control_variance(S_u, C_pu, X1):
@@ -225,7 +226,7 @@ class Engine:
     # -- one step ----------------------------------------------------------------------------
     def step_forward(self, m, S, mz, Sz, leaves, rebuild, keep):
         """``((m', S', mu_u, S_u), cache)`` (``cache`` is ``None`` without ``keep``)."""
-        pi, mi, D = self.pi, self.mi, self.D
+        pi, mi = self.pi, self.mi
         mp = mz[pi]
         Sz_p = Sz[:, pi]
         Sp = Sz_p[pi]
@@ -246,10 +247,10 @@ class Engine:
         Sj = np.concatenate([np.concatenate([Sz, C_zu], axis=1),
                              np.concatenate([C_zu.T, S_u], axis=1)], axis=0)
         mm = mj[mi]
-        Sm = Sj[mi][:, mi]
+        Sm = Sj[self.ix_mm]
         (M, S_D, C_mD), mod_vjp = _traced_call(self.model.predict_moments, [mm, Sm], keep)
         X2, Sm_j = _solve_jittered(Sm, C_mD)
-        Sxm = Sj[:D][:, mi]
+        Sxm = Sj[self.ix_xm]
         C_xD = np.dot(Sxm, X2)                                           # Cov[x, Delta]
         m_next = m + M
         T = S + S_D + C_xD + C_xD.T
