@@ -19,6 +19,13 @@ class RBFPolicy(Policy):
 
     name = "rbf"
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        # the kernels state this class' maths: a subclass that changes them is traced instead
+        if ({"prepare", "_preliminary_moments"} & cls.__dict__.keys()
+                and "preliminary_kernel" not in cls.__dict__):
+            cls.preliminary_kernel = None
+
     def __init__(self, input_dim: int, action_dim: int, u_max, n_basis: int = 20,
                  noise_std: float = 0.01):
         if int(n_basis) < 1:
@@ -87,6 +94,32 @@ class RBFPolicy(Policy):
         M, V, C = se_moments(m, S, Z, beta, ell, anp.ones(self.action_dim), iK=None)
         V = V + 1e-8 * anp.eye(self.action_dim)
         return M, V, C
+
+    def preliminary_kernel(self):
+        """:meth:`_preliminary_moments` as the rollout engine's numpy kernels (the same
+        :func:`~pilco_agent.models.gp.fast.se_forward`/``se_backward`` its primitive runs, no
+        autograd trace per step): ``(forward, backward)`` with
+        ``forward(m [P], S [P, P], prepared, keep) -> (mu [U], S_a [U, U], C [P, U], cache)``
+        and ``backward(cache, gmu, gS_a, gC) -> [gm, gS, gZ, gbeta, gell]`` (the gradients of
+        ``m``, ``S`` and of ``prepared``'s arrays in order). A subclass that overrides
+        ``prepare`` or ``_preliminary_moments`` has none (``None``: the engine traces it)."""
+        from pilco_agent.models.gp.fast import se_backward, se_forward
+
+        U = self.action_dim
+        sf2, jitter = np.ones(U), 1e-8 * np.eye(U)
+
+        def forward(m, S, prepared, keep):
+            Z, beta, ell = prepared
+            M, V, C, cache = se_forward(m, S, Z, beta, ell, sf2, None, keep=keep)
+            return M, V + jitter, C, (cache, (m, S, Z, beta, ell))
+
+        def backward(cache, gM, gV, gC):
+            c, args = cache
+            gm, gS, gZ, gbeta, gell, _, _ = se_backward(c, gM, gV, gC, *args, sf2, None,
+                                                        want_iK=False)
+            return [gm, gS, gZ, gbeta, gell]
+
+        return forward, backward
 
     def get_config(self) -> dict:
         cfg = super().get_config()

@@ -19,7 +19,10 @@ reverse. Three public functions use that one pass:
 
 Which kernels run is declared by the parts, never inferred from which methods a class
 overrides: the policy's :attr:`~pilco_agent.policies.Policy.squashed_moments` (true: the engine
-traces ``_preliminary_moments`` and squashes by hand; false: it traces ``policy.moments``) and
+traces ``_preliminary_moments`` and squashes by hand; false: it traces ``policy.moments``), a
+squashed policy's optional ``preliminary_kernel()`` (numpy forward/backward of
+``_preliminary_moments``, run without a trace: :meth:`RBFPolicy.preliminary_kernel
+<pilco_agent.policies.RBFPolicy.preliminary_kernel>`; absent or ``None``: traced) and
 the cost's :meth:`~pilco_agent.costs.Cost.moment_kernel` (``None``: it traces
 ``cost.feature_moments``). Definiteness is the maths module's one treatment: every predicted
 state covariance gets the model's measurement-noise floor
@@ -213,6 +216,8 @@ class Engine:
             raise ValueError(f"{type(model).__name__}.noise_variance has "
                              f"{self.floor.shape[0]} entries but the state is {self.D}-D")
         self.squashed = bool(policy.squashed_moments)
+        kernel = getattr(policy, "preliminary_kernel", None) if self.squashed else None
+        self.pol_kernel = None if kernel is None else kernel()
         self.u_max = np.asarray(policy.u_max, float)
         self.cost, self.exploration, self.discount = cost, float(exploration), discount
         if cost is not None:
@@ -230,7 +235,12 @@ class Engine:
         mp = mz[pi]
         Sz_p = Sz[:, pi]
         Sp = Sz_p[pi]
-        if self.squashed:
+        if self.pol_kernel is not None:         # the policy's own numpy kernels, no trace
+            forward, backward = self.pol_kernel
+            mu_a, S_a, C_pa, pc = forward(mp, Sp, rebuild(leaves), keep)
+            pol_vjp = (lambda g: backward(pc, *g)) if keep else None
+            mu_u, S_u, C_pu, sq = squash_forward(mu_a, S_a, C_pa, self.u_max)
+        elif self.squashed:
             def pol(mp, Sp, *lv):
                 return self.policy._preliminary_moments(mp, Sp, rebuild(lv))
             (mu_a, S_a, C_pa), pol_vjp = _traced_call(pol, [mp, Sp] + leaves, keep)
