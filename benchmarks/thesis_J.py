@@ -454,6 +454,21 @@ def main(argv=None):
     print("\noptimal torques from x0 = 0 (base reading): "
           + " ".join(f"{x:+.2f}" for x in u_base))
 
+    # other start distributions: the DP cost-to-go V_0 of the base reading, averaged
+    rng = np.random.default_rng(0)
+    n = 20000
+    dists = {"N(0, 1e-3 I) (thesis, ours)": rng.normal(0.0, math.sqrt(1e-3), (n, 2)),
+             "angle uniform on the circle, omega ~ U[-1, 1] (Gymnasium Pendulum-v1's start)":
+                 np.stack([rng.uniform(-1, 1, n), rng.uniform(-np.pi, np.pi, n)], 1),
+             "upright at rest (angle origin read as upright)": np.tile([0.0, np.pi], (n, 1))}
+    print("\nBase reading, expected J* over other start distributions (DP grid value V_0, "
+          "averaged over 20000 draws, seed 0)\n")
+    print("| start | E[J*] | GP 15.02 possible |")
+    print("|---|---|---|")
+    for name, X0 in dists.items():
+        m = float(np.mean(_interp(base_vf[1][0], base_vf[0], X0[:, 0], X0[:, 1])))
+        print(f"| {name} | {m:.3f} | {'yes' if m <= THESIS_GP_J else 'no'} |")
+
     # the base reading from the start states of our evaluation episodes, against the agents
     starts = eval_starts()
     Jst, _, _ = optimal_J(base, 40, starts, weights(40), base_vf)
