@@ -109,7 +109,7 @@ def naive_expected_return(params, data, policy, cost, m0, S0, horizon, layout):
         C_xD = anp.dot(Sj[:D][:, mi], _solve_psd_reference(Sm, C_mD))
         m = m + M
         T = S + S_D + C_xD + anp.transpose(C_xD)
-        S = 0.5 * (T + anp.transpose(T))
+        S = 0.5 * (T + anp.transpose(T)) + np.diag(0.5 * sn2)     # the noise floor
         mz, Sz, _ = angle_features_reference(m, S, cost.angle_dims)
         c, v = cost.feature_moments_reference(mz, Sz)
         total = total + objective(c, v)

@@ -35,6 +35,11 @@ class Policy(ABC):
     name = "policy"
     #: ``moments`` is ``u_max sin`` of ``_preliminary_moments`` (see the module docstring)
     squashed_moments: bool = True
+    #: optional numpy kernels of :meth:`_preliminary_moments` for the rollout engine: a
+    #: method returning ``(forward, backward)`` (the contract is
+    #: :meth:`pilco_agent.policies.RBFPolicy.preliminary_kernel`); ``None``: the engine runs
+    #: ``_preliminary_moments`` under an autograd trace
+    preliminary_kernel = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

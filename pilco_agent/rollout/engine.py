@@ -22,7 +22,7 @@ overrides: the policy's :attr:`~pilco_agent.policies.Policy.squashed_moments` (t
 traces ``_preliminary_moments`` and squashes by hand; false: it traces ``policy.moments``), a
 squashed policy's optional ``preliminary_kernel()`` (numpy forward/backward of
 ``_preliminary_moments``, run without a trace: :meth:`RBFPolicy.preliminary_kernel
-<pilco_agent.policies.RBFPolicy.preliminary_kernel>`; absent or ``None``: traced) and
+<pilco_agent.policies.RBFPolicy.preliminary_kernel>`; ``None``, the Policy default: traced) and
 the cost's :meth:`~pilco_agent.costs.Cost.moment_kernel` (``None``: it traces
 ``cost.feature_moments``). Definiteness is the maths module's one treatment: every predicted
 state covariance gets the model's measurement-noise floor
@@ -216,7 +216,7 @@ class Engine:
             raise ValueError(f"{type(model).__name__}.noise_variance has "
                              f"{self.floor.shape[0]} entries but the state is {self.D}-D")
         self.squashed = bool(policy.squashed_moments)
-        kernel = getattr(policy, "preliminary_kernel", None) if self.squashed else None
+        kernel = policy.preliminary_kernel if self.squashed else None
         self.pol_kernel = None if kernel is None else kernel()
         self.u_max = np.asarray(policy.u_max, float)
         self.cost, self.exploration, self.discount = cost, float(exploration), discount
