@@ -20,9 +20,9 @@ J >= 15.26. This script prints, for each plausible reading of J and of the task,
 
 Run: ``python benchmarks/thesis_J.py [--records docs/reproduction/results.jsonl.gz]``
 (about 10 minutes of one core; ``--quick``: the base reading only) and
-``python benchmarks/thesis_J.py --logdet`` (the figures 4.6-4.11 check: GP and PBP fitted to
-swing-up data, ``log det`` of the latent against the noisy prediction). Output committed as
-``benchmarks/results/thesis_J.txt``.
+``python benchmarks/thesis_J.py --logdet`` (the figures 4.6-4.11 check: a GP fitted to swing-up
+data, ``--pbp-epochs 350`` also a PBP network (slow); ``log det`` of the latent against the
+noisy prediction). Both outputs committed in ``benchmarks/results/thesis_J.txt``.
 """
 from __future__ import annotations
 
@@ -356,13 +356,14 @@ def readings(base: Task):
     return out
 
 
-def logdet_check(seed: int = 0, n_trials: int = 11, pbp_epochs: int = 350) -> str:
-    """Figures 4.6-4.11 check: ``log det Sigma`` of a GP and a PBP network fitted to swing-up
+def logdet_check(seed: int = 0, n_trials: int = 11, pbp_epochs: int | None = None) -> str:
+    """Figures 4.6-4.11 check: ``log det Sigma`` of a GP (and a PBP network) fitted to swing-up
     data, latent ``f`` against ``y = f + noise``, on the harness' 25 x 25 grid at
     ``u = 0, -2.5, 1.25``. Data: ``n_trials`` trials of 40 steps from ``x0 ~ N(0, 1e-3 I)``, the
     first with uniform random torques, the others the optimal swing-up torques (base reading)
     plus uniform noise of +-0.25 N m, the kind of data the final PILCO policy collects.
-    Returns the printed table (quantiles over the grid)."""
+    ``pbp_epochs``: also fit a PBP network for that many epochs (slow: 350 epochs take more
+    than 15 minutes of CPU). Returns the printed table (quantiles over the grid)."""
     from pilco_agent.envs.pendulum import pendulum_step
     from pilco_agent.harness.diagnostics import CONTROLS, grid_states
     from pilco_agent.models.gp import GPModel
@@ -389,8 +390,9 @@ def logdet_check(seed: int = 0, n_trials: int = 11, pbp_epochs: int = 350) -> st
             x = xn
     Z = layout.model_point(np.array(Xs), np.array(Us))
     Y = np.array(Ys)
-    models = {"gp": GPModel(seed=seed).fit(Z, Y),
-              "pbp": PBPModel(epochs=pbp_epochs, seed=seed).fit(Z, Y)}
+    models = {"gp": GPModel(seed=seed).fit(Z, Y)}
+    if pbp_epochs:
+        models["pbp"] = PBPModel(epochs=pbp_epochs, seed=seed).fit(Z, Y)
     _, _, G = grid_states()
     lines = [f"log det Sigma over the 25 x 25 grid (median [q10, q90]); {len(Z)} transitions",
              "", "| model | noise variance per output | u | latent f (ours) | "
@@ -416,9 +418,11 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="the base reading only")
     ap.add_argument("--logdet", action="store_true",
                     help="only the figures 4.6-4.11 check (latent vs noisy log det)")
+    ap.add_argument("--pbp-epochs", type=int, default=None,
+                    help="with --logdet: also fit a PBP network (slow)")
     args = ap.parse_args(argv)
     if args.logdet:
-        print(logdet_check())
+        print(logdet_check(pbp_epochs=args.pbp_epochs))
         return
     np.set_printoptions(precision=4, suppress=True)
 
