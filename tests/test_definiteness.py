@@ -60,14 +60,30 @@ def parts():
 
 
 def recording(model):
-    """Records every model-input covariance the rollout hands to ``model``."""
+    """Records every model-input covariance the rollout hands to ``model`` (through its
+    numpy kernels if it has them, else through ``predict_moments``); undo with
+    :func:`stop_recording`."""
     seen, inner = [], model.predict_moments
 
     def predict_moments(m, S):
         seen.append(np.array(autograd.tracer.getval(S), float))
         return inner(m, S)
     model.predict_moments = predict_moments
+    kernels = model.moment_kernel()
+    if kernels is not None:
+        forward, backward = kernels
+
+        def recorded_forward(m, S, keep):
+            seen.append(np.array(S, float))
+            return forward(m, S, keep)
+        model.moment_kernel = lambda: (recorded_forward, backward)
     return seen
+
+
+def stop_recording(model):
+    del model.predict_moments
+    if "moment_kernel" in vars(model):
+        del model.moment_kernel
 
 
 @pytest.mark.parametrize("name", sorted(MODELS))
@@ -81,7 +97,7 @@ def test_nearly_certain_rollout_gradient_and_search_stay_finite_and_psd(fitted, 
     try:
         traj = rollout(model, policy, cost, m0, S0, H, layout)
     finally:
-        del model.predict_moments
+        stop_recording(model)
     assert np.all(np.isfinite(traj.means)) and np.all(np.isfinite(traj.covs))
     lam = np.array([np.linalg.eigvalsh(S) for S in traj.covs[1:]])
     assert lam.min() >= 0                                          # no margin

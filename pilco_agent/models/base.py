@@ -45,6 +45,13 @@ class DynamicsModel(ABC):
     #: short name used by the agent's string aliases and in archives
     name: str = "model"
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        # a kernel states its class' predict_moments: a subclass that changes the moments
+        # without declaring its own kernel is run under a trace instead
+        if "predict_moments" in cls.__dict__ and "moment_kernel" not in cls.__dict__:
+            cls.moment_kernel = DynamicsModel.moment_kernel
+
     def __init__(self):
         self.fit_info: dict = {}
 
@@ -97,6 +104,13 @@ class DynamicsModel(ABC):
         the measurement noise). A model that does not override it is taken as noise-free (no
         floor) and must then keep its predicted covariances PSD itself."""
         return np.zeros(self.output_dim)
+
+    def moment_kernel(self):
+        """Optional numpy kernels of :meth:`predict_moments` for the rollout engine:
+        ``(forward, backward)`` with the contract of
+        :func:`pilco_agent.models.gp.fast.se_moment_kernels` (no autograd trace per step, no input
+        checks), or ``None`` (the default): the engine runs ``predict_moments`` under a trace."""
+        return None
 
     def predict_moments_reference(self, m, S):
         """:meth:`predict_moments` through the plain ``autograd.numpy`` statement (the oracle).

@@ -218,6 +218,7 @@ class Engine:
         self.squashed = bool(policy.squashed_moments)
         kernel = policy.preliminary_kernel if self.squashed else None
         self.pol_kernel = None if kernel is None else kernel()
+        self.mod_kernel = model.moment_kernel()     # None: predict_moments under a trace
         self.u_max = np.asarray(policy.u_max, float)
         self.cost, self.exploration, self.discount = cost, float(exploration), discount
         if cost is not None:
@@ -236,9 +237,9 @@ class Engine:
         Sz_p = Sz[:, pi]
         Sp = Sz_p[pi]
         if self.pol_kernel is not None:         # the policy's own numpy kernels, no trace
-            forward, backward = self.pol_kernel
-            mu_a, S_a, C_pa, pc = forward(mp, Sp, rebuild(leaves), keep)
-            pol_vjp = (lambda g: backward(pc, *g)) if keep else None
+            pol_forward, pol_backward = self.pol_kernel
+            mu_a, S_a, C_pa, pc = pol_forward(mp, Sp, rebuild(leaves), keep)
+            pol_vjp = (lambda g: pol_backward(pc, *g)) if keep else None
             mu_u, S_u, C_pu, sq = squash_forward(mu_a, S_a, C_pa, self.u_max)
         elif self.squashed:
             def pol(mp, Sp, *lv):
@@ -258,7 +259,12 @@ class Engine:
                              np.concatenate([C_zu.T, S_u], axis=1)], axis=0)
         mm = mj[mi]
         Sm = Sj[self.ix_mm]
-        (M, S_D, C_mD), mod_vjp = _traced_call(self.model.predict_moments, [mm, Sm], keep)
+        if self.mod_kernel is not None:         # the model's own numpy kernels, no trace
+            mod_forward, mod_backward = self.mod_kernel
+            M, S_D, C_mD, mc = mod_forward(mm, Sm, keep)
+            mod_vjp = (lambda g: mod_backward(mc, *g)) if keep else None
+        else:
+            (M, S_D, C_mD), mod_vjp = _traced_call(self.model.predict_moments, [mm, Sm], keep)
         X2, Sm_j = _solve_jittered(Sm, C_mD)
         Sxm = Sj[self.ix_xm]
         C_xD = np.dot(Sxm, X2)                                           # Cov[x, Delta]

@@ -27,7 +27,7 @@ import numpy as np
 from pilco_agent.autodiff import fused_primitive, is_traced
 from pilco_agent.models.gp.maths import output_pairs
 
-__all__ = ["se_backward", "se_forward", "se_moments"]
+__all__ = ["se_backward", "se_forward", "se_moment_kernels", "se_moments"]
 
 
 class _Pairs(NamedTuple):
@@ -261,3 +261,22 @@ def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None):
 
 
 se_moments.fused = _se_moments          # the primitive itself (tests look at its cache slot)
+
+
+def se_moment_kernels(X, beta, ell, sf2, iK):
+    """The rollout engine's numpy kernels of ``(m, S) -> se_moments(m, S, X, beta, ell, sf2,
+    iK)`` with the other arguments fixed (a fitted model's arrays): ``(forward, backward)``,
+    ``forward(m [D], S [D, D], keep) -> (M [E], V [E, E], C [D, E], cache)`` and
+    ``backward(cache, gM, gV, gC) -> [gm, gS]``, the same :func:`se_forward`/:func:`se_backward`
+    the primitive runs, without an autograd trace per call and without input checks."""
+    def forward(m, S, keep):
+        M, V, C, cache = se_forward(m, S, X, beta, ell, sf2, iK, keep=keep)
+        return M, V, C, (cache, m, S)
+
+    def backward(cache, gM, gV, gC):
+        c, m, S = cache
+        g = se_backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=False,
+                        want_beta=False)
+        return [g[0], g[1]]
+
+    return forward, backward

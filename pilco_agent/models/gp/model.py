@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 from pilco_agent import validation
 from pilco_agent.linalg import FactorizationError, robust_cholesky
 from pilco_agent.models.base import DynamicsModel
-from pilco_agent.models.gp.fast import se_moments
+from pilco_agent.models.gp.fast import se_moment_kernels, se_moments
 from pilco_agent.models.gp.maths import (
     hypcurb_penalty,
     nlml_and_grad,
@@ -325,6 +325,12 @@ class GPModel(DynamicsModel):
         self._require_fitted()
         m, S = validation.check_mean_cov(m, S, dim=self._X.shape[1], name="input")
         return se_moments(m, S, self._X, self._beta, self._ell, self._sf2, self._iK)
+
+    def moment_kernel(self):
+        """:meth:`predict_moments` as the rollout engine's numpy kernels
+        (:func:`~pilco_agent.models.gp.fast.se_moment_kernels` on the fitted arrays)."""
+        self._require_fitted()
+        return se_moment_kernels(self._X, self._beta, self._ell, self._sf2, self._iK)
 
     def predict_moments_reference(self, m, S):
         """:meth:`predict_moments` through :func:`~pilco_agent.models.gp.maths.se_moments_reference`

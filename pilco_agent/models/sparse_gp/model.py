@@ -11,6 +11,7 @@ from pilco_agent import validation
 from pilco_agent.linalg import FactorizationError
 from pilco_agent.models.base import DynamicsModel
 from pilco_agent.models.gp import GPModel, check_se_hypers, hypcurb_penalty, se_moments
+from pilco_agent.models.gp.fast import se_moment_kernels
 from pilco_agent.models.sparse_gp import fast, maths
 
 __all__ = ["SparseGPModel"]
@@ -342,6 +343,15 @@ class SparseGPModel(DynamicsModel):
             return self._exact.predict_moments(m, S)
         m, S = validation.check_mean_cov(m, S, dim=self._X.shape[1], name="input")
         return se_moments(m, S, self._Xu, self._beta, self._ell, self._sf2, self._W)
+
+    def moment_kernel(self):
+        """:meth:`predict_moments` as the rollout engine's numpy kernels: the exact GP's while
+        the data fit, else :func:`~pilco_agent.models.gp.fast.se_moment_kernels` on
+        ``(Xu, beta, W)``."""
+        self._require_fitted()
+        if self._exact is not None:
+            return self._exact.moment_kernel()
+        return se_moment_kernels(self._Xu, self._beta, self._ell, self._sf2, self._W)
 
     def predict_moments_reference(self, m, S):
         """:meth:`predict_moments` by the plain ``autograd.numpy`` statements (sparse:
