@@ -483,3 +483,31 @@ class TestGPContract(DynamicsModelContract):
         X, Y = _known_data(np.random.default_rng(20), N=40)
         X = np.column_stack([X, 0.5 * X[:, 0] - X[:, 1]])
         return cls.make_unfitted().fit(X, Y), X
+
+
+def test_moment_kernel_is_predict_moments_and_an_override_is_traced():
+    """The engine's numpy kernels give predict_moments' values and its VJP; a subclass that
+    changes the moments without its own kernel has none (the engine then traces it)."""
+    rng = np.random.default_rng(5)
+    X, Y = make_problem(rng)[:2]
+    gp = GPModel(n_restarts=0, max_iter=30, seed=0).fit(X, Y)
+    m, S = X.mean(axis=0), covariances(rng, X.shape[1], np.ones(X.shape[1]))["broad"]
+    forward, backward = gp.moment_kernel()
+    M, V, C, cache = forward(m, S, True)
+    for a, b in zip((M, V, C), gp.predict_moments(m, S), strict=True):
+        np.testing.assert_array_equal(a, b)
+    gM, gV, gC = rng.standard_normal(M.shape), rng.standard_normal(V.shape), \
+        rng.standard_normal(C.shape)
+
+    def scalar(m, S):
+        M, V, C = gp.predict_moments(m, S)
+        return anp.sum(M * gM) + anp.sum(V * gV) + anp.sum(C * gC)
+    gm, gS = backward(cache, gM, gV, gC)
+    np.testing.assert_allclose(gm, autograd.grad(scalar, 0)(m, S), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(gS, autograd.grad(scalar, 1)(m, S), rtol=1e-12, atol=1e-15)
+
+    class Shifted(GPModel):
+        def predict_moments(self, m, S):
+            M, V, C = super().predict_moments(m, S)
+            return M + 1.0, V, C
+    assert Shifted().moment_kernel() is None
