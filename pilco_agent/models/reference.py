@@ -10,8 +10,9 @@ class ReferenceMoments:
     """``model`` with :meth:`~pilco_agent.models.base.DynamicsModel.predict_moments_reference`
     (the plain ``autograd.numpy`` statement) as its ``predict_moments``.
 
-    Exposes ``predict_moments``, ``input_dim``, ``output_dim`` and ``noise_variance`` (the
-    rollout's state noise floor), so a whole propagation can run
+    Exposes ``predict_moments``, ``input_dim``, ``output_dim``, ``noise_variance`` (the
+    rollout's state noise floor) and ``moment_kernel() -> None`` (the engine traces the
+    reference statement, never the fast kernels), so a whole propagation can run
     on it: the oracle the fast paths are tested and benchmarked against
     (``tests/test_cp_vjp.py``, ``benchmarks/bench_pbp_rollout.py``, ...).
     """
@@ -29,3 +30,7 @@ class ReferenceMoments:
     def noise_variance(self):
         """The wrapped model's ``noise_variance [E]`` (the same floor as the fast path's)."""
         return self.model.noise_variance
+
+    def moment_kernel(self):
+        """``None``: the engine runs :meth:`predict_moments` (the reference) under a trace."""
+        return None
