@@ -220,8 +220,8 @@ class CartPoleSwingUpEnv(ODEEnv):
     `[p, v, omega, th, sin th, cos th]`), horizon 40, `agent_defaults` of the reference (1 random
     trial, 15 iterations, RBF policy with 10 bases, `dynamics="sparse-gp"`: the reference's
     `gp1d` with 300 shared pseudo-inputs, the exact GP until the data outgrow them).
-    **Success**: the tip within **0.1 m** (a fifth of the pole's length, as the pendulum's 0.2 m of 1 m) of `(0, l)` for the last
-    1 s of the episode.
+    **Success**: the tip within **0.1 m** (a fifth of the pole's length, as the pendulum's
+    0.2 m of 1 m) of `(0, l)` for the last 1 s of the episode.
 
     ## Arguments
 
