@@ -17,18 +17,22 @@ reverse. Three public functions use that one pass:
   objective of that pass;
 * :func:`propagate` -- one step as one autograd primitive.
 
-Which kernels run is declared by the parts, never inferred from which methods a class
-overrides: the policy's :attr:`~pilco_agent.policies.Policy.squashed_moments` (true: the engine
-traces ``_preliminary_moments`` and squashes by hand; false: it traces ``policy.moments``), a
-squashed policy's optional ``preliminary_kernel()`` (numpy forward/backward of
-``_preliminary_moments``, run without a trace: :meth:`RBFPolicy.preliminary_kernel
-<pilco_agent.policies.RBFPolicy.preliminary_kernel>`; ``None``, the Policy default: traced) and
-the cost's :meth:`~pilco_agent.costs.Cost.moment_kernel` (``None``: it traces
+Which kernels run is declared by the parts (the engine never looks at which methods a class
+overrides; a class that overrides a part's maths without declaring its own kernel has none, set
+by that base class' ``__init_subclass__``): the policy's
+:attr:`~pilco_agent.policies.Policy.squashed_moments` (true: the engine squashes by hand; false:
+it traces ``policy.moments``), a squashed policy's ``preliminary_kernel()`` (numpy
+forward/backward of ``_preliminary_moments``, run without a trace:
+:meth:`RBFPolicy.preliminary_kernel <pilco_agent.policies.RBFPolicy.preliminary_kernel>`;
+``None``, the Policy default: ``_preliminary_moments`` is traced), the model's
+:meth:`~pilco_agent.models.base.DynamicsModel.moment_kernel` (the GP's and the sparse GP's
+``se_forward``/``se_backward``; ``None``, the default: ``predict_moments`` is traced) and the
+cost's :meth:`~pilco_agent.costs.Cost.moment_kernel` (``None``: it traces
 ``cost.feature_moments``). Definiteness is the maths module's one treatment: every predicted
 state covariance gets the model's measurement-noise floor
 (:func:`~pilco_agent.rollout.maths.state_noise_floor`, a constant: the backward pass has no term
-for it), so no state is more certain than the sensor and no covariance is clipped. The
-model's ``predict_moments`` is always a black box. Traced calls
+for it), so no state is more certain than the sensor and no covariance is clipped. A model
+without kernels is a black box behind ``predict_moments``. Traced calls
 are recorded on their own (a handful of nodes, :func:`_traced_call`) and pulled back inside the
 hand-written pass, so any model, policy or cost that autograd can differentiate works. The VJPs
 are first order only; gradients flow to the start ``(m0, S0)`` and the arrays of
