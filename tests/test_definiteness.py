@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from pilco_agent.costs import SaturatingCost
-from pilco_agent.models.base import DynamicsModel
 from pilco_agent.policies import LinearPolicy
 from pilco_agent.registry import build
 from pilco_agent.rollout import StateLayout, expected_return, maths, optimize_policy, rollout
+from tests.test_rollout import LinearModel
 
 DT, H = 0.1, 60
 MODELS = {
@@ -115,41 +115,17 @@ def test_nearly_certain_rollout_gradient_and_search_stay_finite_and_psd(fitted, 
     assert min(np.linalg.eigvalsh(S).min() for S in after.covs[1:]) >= 0
 
 
-class Contracting(DynamicsModel):
+class Contracting(LinearModel):
     """A model that predicts every state to collapse onto a point: ``Delta = -x`` exactly
-    (inputs ``[x1, x2, u]``), so ``S' = S + S_D + C + C^T = 0`` up to round-off. The CP study's
-    failure in its purest form: a propagation that makes the state more certain than the
-    measurement noise allows."""
+    (inputs ``[x1, x2, u]``, :class:`tests.test_rollout.LinearModel` with ``A = [-I, 0]``), so
+    ``S' = S + S_D + C + C^T = 0`` up to round-off. The CP study's failure in its purest form: a
+    propagation that makes the state more certain than the measurement noise allows."""
 
     name = "contracting"
 
     def __init__(self, noise_variance):
-        super().__init__()
+        super().__init__(np.hstack([-np.eye(2), np.zeros((2, 1))]), np.zeros(2))
         self._noise = np.asarray(noise_variance, float)
-
-    is_fitted = True
-    input_dim = 3
-    output_dim = 2
-
-    def fit(self, X, Y, rng=None):
-        return self
-
-    def predict(self, X, include_noise=False):
-        X = np.asarray(X, float)
-        return -X[:, :2], np.zeros((len(X), 2))
-
-    def predict_moments(self, m, S):
-        return -m[:2], S[:2, :2], -S[:, :2]
-
-    def get_config(self):
-        return {}
-
-    def get_arrays(self):
-        return {}
-
-    @classmethod
-    def from_saved(cls, config, arrays):
-        return cls(np.zeros(2))
 
     @property
     def noise_variance(self):
