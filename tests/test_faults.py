@@ -31,6 +31,7 @@ import pytest
 import pilco_agent  # noqa: F401  (registers the env)
 from pilco_agent import PilcoAgent
 from pilco_agent.agent.trials import TrialError
+from pilco_agent.harness import experiment
 from pilco_agent.harness.experiment import AgentSpec, Experiment, ResultStore, run_experiment
 
 pytestmark = pytest.mark.slow
@@ -241,9 +242,18 @@ def test_a_second_sweep_on_the_same_results_file_is_refused(tmp_path):
     assert [r["key"] for r in lines] == ["earlier|seed=0|x", runs[0]["key"]]
 
 
-def test_two_concurrent_sweeps_one_runs_one_is_refused(tmp_path):
+def test_two_concurrent_sweeps_one_runs_one_is_refused(tmp_path, monkeypatch):
     path = tmp_path / "results.jsonl"
     err = {}
+    # the first sweep's run waits until the second sweep has been refused, so the first holds
+    # its lock for the whole attempt however fast a run is (no timing race)
+    refused = threading.Event()
+    real_run_task = experiment.run_task
+
+    def waiting_run_task(task):
+        refused.wait(60)
+        return real_run_task(task)
+    monkeypatch.setattr(experiment, "run_task", waiting_run_task)
 
     def first():
         try:
@@ -258,6 +268,7 @@ def test_two_concurrent_sweeps_one_runs_one_is_refused(tmp_path):
         time.sleep(0.05)
     with pytest.raises(RuntimeError, match=rf"another sweep \(pid {os.getpid()}\)"):
         run_experiment(tiny_experiment(seeds=(1,)), path, backend="serial", progress=False)
+    refused.set()
     th.join(timeout=600)
     assert "exc" not in err
     lines = [json.loads(x) for x in path.read_text().splitlines()]
