@@ -14,8 +14,9 @@ ratio of medians against the first configuration measured in the same invocation
 
 Configurations: ``new`` = the library defaults as they are; ``old`` = the defaults before
 issue 16 (policy-search restarts serial, scipy's L-BFGS-B tolerances, the exact GP with its
-old fit settings), recreated through public settings so that both can run interleaved under
-the same load. The machine is shared: compare only figures of one invocation.
+old fit settings); ``s6`` = today's defaults but scipy's ``ftol`` after the first success too
+(the defaults before ``opt_ftol_solved``); all recreated through public settings so that
+they can run interleaved under the same load. The machine is shared: compare only figures of one invocation.
 """
 from __future__ import annotations
 
@@ -26,10 +27,14 @@ import statistics
 import time
 
 #: the defaults before issue 16, through public settings
-OLD = {"search": {"n_jobs": 1, "ftol": 2.220446049250313e-09, "gtol": 1e-5},
-       "dynamics": "gp", "dynamics_kwargs": {}, "agent_kwargs": {}}
+SCIPY_FTOL = 2.220446049250313e-09
+OLD = {"search": {"n_jobs": 1, "ftol": SCIPY_FTOL, "gtol": 1e-5},
+       "dynamics": "gp", "dynamics_kwargs": {}, "agent_kwargs": {"opt_ftol_solved": SCIPY_FTOL}}
 NEW = {"search": {}, "dynamics": None, "dynamics_kwargs": None, "agent_kwargs": {}}
-CONFIGS = {"old": OLD, "new": NEW}
+#: the defaults at the end of session 6: scipy's ftol also after the first success
+S6 = {"search": {}, "dynamics": None, "dynamics_kwargs": None,
+      "agent_kwargs": {"opt_ftol_solved": SCIPY_FTOL}}
+CONFIGS = {"old": OLD, "new": NEW, "s6": S6}
 
 
 def run_one(seed: int, config: str, iterations: int, dynamics: str | None,
@@ -100,7 +105,7 @@ def main():
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--parallel-runs", type=int, default=1,
                    help="runs at once (joblib loky workers); 1: in this process")
-    p.add_argument("--configs", default="new", help="comma-separated: new, old (interleaved "
+    p.add_argument("--configs", default="new", help="comma-separated: new, old, s6 (interleaved "
                    "per seed in this order)")
     p.add_argument("--dynamics", default=None, help="override the dynamics alias")
     p.add_argument("--n-jobs", type=int, default=None,

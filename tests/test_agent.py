@@ -274,6 +274,34 @@ def test_trial_length_follows_trial_steps_when_the_horizon_grows(monkeypatch, tr
     assert a.num_timesteps == random_steps + sum(expected)
 
 
+def test_searches_after_the_first_success_use_opt_ftol_solved(monkeypatch):
+    """Until a trial succeeds the searches get scipy's tolerance (``ftol=None``) and the
+    restart; from the iteration after the first success on, ``opt_ftol_solved`` and no
+    restart; a failed trial after a success does not undo it."""
+    import pilco_agent.agent.agent as agent_module
+    seen, outcomes = [], iter([False, True, False, True])
+    real = agent_module.optimize_policy
+
+    def spy(*args, **kwargs):
+        seen.append((kwargs["ftol"], kwargs["n_restarts"]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(agent_module, "optimize_policy", spy)
+    monkeypatch.setattr(PilcoAgent, "_success", lambda self, trial: (next(outcomes), None))
+    a = PilcoAgent("linear", make_env(), seed=0, horizon=5, opt_max_iter=1,
+                   opt_ftol_solved=3e-4, dynamics_kwargs={"n_restarts": 0, "max_iter": 20})
+    a.learn(n_iterations=4)
+    assert seen == [(None, 1), (None, 1), (3e-4, 0), (3e-4, 0)]
+    assert a.settings["opt_ftol_solved"] == 3e-4
+    assert PilcoAgent("linear", make_env()).settings["opt_ftol_solved"] == 1e-6
+
+
+@pytest.mark.parametrize("bad", [-1e-6, 1.0, float("nan"), "loose", True])
+def test_bad_opt_ftol_solved_is_refused(bad):
+    with pytest.raises(ValueError, match="opt_ftol_solved"):
+        PilcoAgent("linear", opt_ftol_solved=bad)
+
+
 @pytest.mark.parametrize("bad", [0, -3, 2.5, "episode", True])
 def test_bad_trial_steps_is_refused(bad):
     with pytest.raises(ValueError, match="trial_steps"):

@@ -152,8 +152,12 @@ class PilcoAgent:
         a trial also ends when the env terminates (the terminal state is kept) or truncates
         it (the time limit included)), opt_max_iter (L-BFGS iterations, 100),
         opt_restarts (extra searches from fresh random policies until the first successful
-        trial, always for a task without a success measure; 1), exploration (``b`` of
-        eq. 3.10, 0), discount (1).
+        trial, always for a task without a success measure; 1), opt_ftol_solved (L-BFGS-B's
+        relative-decrease tolerance, scipy's ``ftol``, once a trial has succeeded, 1e-6;
+        before that scipy's 2.2e-9: a search that escapes the initial plateau often crawls
+        along it first, while after a success the searches polish a policy that already
+        works and gain < 0.2 in J over 100 iterations, ``benchmarks/bench_search_trace.py``),
+        exploration (``b`` of eq. 3.10, 0), discount (1).
 
     Seeding: ``seed`` (an int, or ``None`` for fresh OS entropy kept as ``seed_entropy``)
     seeds the agent's generator ``rng``, from which every trial's reset seed and random
@@ -173,8 +177,9 @@ class PilcoAgent:
                  cost_kwargs=None, angle_dims=None, initial_mean=None, initial_cov=None,
                  extra_initial_states=None, n_random_trials=None, n_iterations=None,
                  evaluation=None, eps_eval=None, horizon_extension=None, max_horizon=None,
-                 trial_steps=None, opt_max_iter=None, opt_restarts=None, exploration=None,
-                 discount=None, action_repeat=None, start_distribution=None,
+                 trial_steps=None, opt_max_iter=None, opt_restarts=None,
+                 opt_ftol_solved=None, exploration=None, discount=None, action_repeat=None,
+                 start_distribution=None,
                  seed: int | None = None, verbose: int = 0,
                  tensorboard_log: str | None = None):
         if task is not None and not isinstance(task, TaskSpec):
@@ -184,8 +189,8 @@ class PilcoAgent:
                      n_iterations=n_iterations, evaluation=evaluation, eps_eval=eps_eval,
                      horizon_extension=horizon_extension, max_horizon=max_horizon,
                      trial_steps=trial_steps, opt_max_iter=opt_max_iter,
-                     opt_restarts=opt_restarts, exploration=exploration, discount=discount,
-                     action_repeat=action_repeat, start_distribution=start_distribution)
+                     opt_restarts=opt_restarts, opt_ftol_solved=opt_ftol_solved,
+                     exploration=exploration, discount=discount, action_repeat=action_repeat, start_distribution=start_distribution)
         self._explicit: dict[str, Any] = {k: check_setting(k, v) for k, v in given.items()
                                           if v is not None}
         parts = dict(policy=policy, policy_kwargs=policy_kwargs, dynamics=dynamics,
@@ -547,6 +552,7 @@ class PilcoAgent:
         res = optimize_policy(model, self.policy, self.cost, m0, S0, self.horizon, self.layout,
                               max_iter=s["opt_max_iter"],
                               n_restarts=0 if self.solved else s["opt_restarts"],
+                              ftol=s["opt_ftol_solved"] if self.solved else None,
                               exploration=s["exploration"], discount=s["discount"],
                               rng=self.rng, init_kwargs=self._policy_init_kwargs())
         t2 = time.perf_counter()
