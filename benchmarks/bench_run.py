@@ -16,7 +16,8 @@ Configurations: ``new`` = the library defaults as they are; ``old`` = the defaul
 issue 16 (policy-search restarts serial, scipy's L-BFGS-B tolerances, the exact GP with its
 old fit settings); ``s6`` = today's defaults but scipy's ``ftol`` after the first success too
 (the defaults before ``opt_ftol_solved``); all recreated through public settings so that
-they can run interleaved under the same load. The machine is shared: compare only figures of one invocation.
+they can run interleaved under the same load. The machine is shared: compare only figures of
+one invocation.
 """
 from __future__ import annotations
 

@@ -190,7 +190,8 @@ class PilcoAgent:
                      horizon_extension=horizon_extension, max_horizon=max_horizon,
                      trial_steps=trial_steps, opt_max_iter=opt_max_iter,
                      opt_restarts=opt_restarts, opt_ftol_solved=opt_ftol_solved,
-                     exploration=exploration, discount=discount, action_repeat=action_repeat, start_distribution=start_distribution)
+                     exploration=exploration, discount=discount, action_repeat=action_repeat,
+                     start_distribution=start_distribution)
         self._explicit: dict[str, Any] = {k: check_setting(k, v) for k, v in given.items()
                                           if v is not None}
         parts = dict(policy=policy, policy_kwargs=policy_kwargs, dynamics=dynamics,
