@@ -7,9 +7,10 @@
 Each run is ``PilcoAgent("rbf", gym.make("pilco/PendulumODE-v0"), seed=s)
 .learn(n_iterations=10)`` (``--dynamics`` to choose the model; default: the agent's). Prints
 per run: wall clock, CPU seconds of the run's own process (policy-search workers excluded),
-the load average at its start and end, per-iteration fit / policy-search / trial seconds and
-``N``, success within the iterations and interaction (s, random trial included) up to and
-including the first successful trial; then per configuration the median wall clock and the
+the load average at its start and end, per-iteration fit / policy-search / trial seconds,
+``N``, L-BFGS iterations and objective evaluations, the trial's summed cost (J), success
+within the iterations and interaction (s, random trial included) up to and including the first
+successful trial; then per configuration the median wall clock and the
 ratio of medians against the first configuration measured in the same invocation.
 
 Configurations: ``new`` = the library defaults as they are; ``old`` = the defaults before
@@ -81,6 +82,8 @@ def run_one(seed: int, config: str, iterations: int, dynamics: str | None,
             "policy_s": [r["seconds_policy"] for r in hist],
             "trial_s": [r["seconds_trial"] for r in hist],
             "opt_iterations": [r["opt_iterations"] for r in hist],
+            "opt_evaluations": [r["opt_evaluations"] for r in hist],
+            "trial_returns": [float(r["trial_return"]) for r in hist],
             "successes": [bool(r["success"]) for r in hist]}
 
 
@@ -89,10 +92,13 @@ def report(r: dict) -> str:
              f"cpu {r['cpu_s']:.1f} s, load {r['load_start']:.1f} -> {r['load_end']:.1f}; "
              f"success {r['success']} (first at iteration {r['first_success_iteration']}, "
              f"{r['interaction_s_to_success']} s of interaction incl. that trial)",
-             "   it     N   H    fit_s  search_s  trial_s  L-BFGS its  success"]
+             "   it     N   H    fit_s  search_s  trial_s  L-BFGS its  evals  trial J  success"]
     for i in range(len(r["n"])):
+        evals = r.get("opt_evaluations", [None] * len(r["n"]))[i]
+        trial_j = r.get("trial_returns", [float("nan")] * len(r["n"]))[i]
         lines.append(f"  {i + 1:3d} {r['n'][i]:5d} {r['horizon'][i]:3d} {r['fit_s'][i]:8.2f} "
                      f"{r['policy_s'][i]:9.2f} {r['trial_s'][i]:8.2f} {r['opt_iterations'][i]:10d}"
+                     f" {evals if evals is not None else '-':>6} {trial_j:8.2f}"
                      f"  {r['successes'][i]}")
     lines.append(f"  total fit {sum(r['fit_s']):.1f} s, search {sum(r['policy_s']):.1f} s, "
                  f"trials {sum(r['trial_s']):.1f} s")
