@@ -108,6 +108,22 @@ def test_missing_file_is_file_not_found(tmp_path):
         PilcoAgent.load(tmp_path / "nope.zip")
 
 
+def test_archive_without_the_later_settings_loads_with_their_earlier_behaviour(
+        tmp_path_factory):
+    """An archive written before ``action_repeat``, ``start_distribution`` and
+    ``opt_ftol_solved`` existed loads with what every agent did then (scipy's ftol after a
+    success, too), not with today's defaults."""
+    from pilco_agent.agent.state import LATER_SETTINGS
+    from pilco_agent.rollout.search import DEFAULT_FTOL
+    meta = base_meta()
+    for k in LATER_SETTINGS:
+        meta["agent"]["settings"].pop(k, None)
+    a = load_bytes(tmp_path_factory, pack(meta))
+    assert a.settings["opt_ftol_solved"] == DEFAULT_FTOL
+    assert a.settings["action_repeat"] == 1 and a.settings["start_distribution"] == "task"
+    assert load_bytes(tmp_path_factory, base_bytes()).settings["opt_ftol_solved"] == 1e-6
+
+
 def test_future_version_names_both_versions(tmp_path_factory):
     meta = base_meta()
     meta["format_version"] = archive.FORMAT_VERSION + 1

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from pilco_agent.rollout.search import DEFAULT_FTOL
+
 
 class StateError(ValueError):
     """An agent state (or archive content) that is malformed; the message names the field."""
@@ -36,7 +38,7 @@ SETTING_DEFAULTS: dict[str, Any] = {
 #: settings added after archive format 2 first shipped: a stored state without them gets
 #: these values (what every agent did before they existed)
 LATER_SETTINGS: dict[str, Any] = {"action_repeat": 1, "start_distribution": "task",
-                                  "opt_ftol_solved": 2.220446049250313e-09}
+                                  "opt_ftol_solved": DEFAULT_FTOL}
 TRIAL_STEPS_WORDS = ("initial", "horizon")
 #: ``start_distribution``: ``"task"`` (the declared start, else the observed starts' mean with
 #: ``1e-2 I``) or ``"observed"`` (mean and covariance of the observed starts)
