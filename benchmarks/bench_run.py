@@ -28,8 +28,9 @@ import os
 import statistics
 import time
 
+from pilco_agent.rollout.search import DEFAULT_FTOL as SCIPY_FTOL  # scipy's L-BFGS-B ftol
+
 #: the defaults before issue 16, through public settings
-SCIPY_FTOL = 2.220446049250313e-09
 OLD = {"search": {"n_jobs": 1, "ftol": SCIPY_FTOL, "gtol": 1e-5},
        "dynamics": "gp", "dynamics_kwargs": {}, "agent_kwargs": {"opt_ftol_solved": SCIPY_FTOL}}
 NEW = {"search": {}, "dynamics": None, "dynamics_kwargs": None, "agent_kwargs": {}}
