@@ -1,6 +1,7 @@
 """Policy search (:mod:`pilco_agent.rollout.search`): restarts in worker processes give the
 serial result bit for bit, the best search is kept, results are deterministic given the
 generator, the worker count resolves as documented, the stopping tolerances act."""
+import autograd
 import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
@@ -138,3 +139,32 @@ def test_n_jobs_resolution(monkeypatch):
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="n_jobs"):
             set_n_jobs(bad)
+
+
+def test_a_flat_start_on_a_saturated_cost_is_searched_not_declared_converged():
+    """A cost of width 0.25 saturates: every step costs 1 - 1e-13 and J's gradient (1e-11)
+    already meets gtol, so plain L-BFGS-B stops at its start (the pendubot's first searches
+    did). The search must walk off the plateau: iterations run, J falls by far more than its
+    round-off (1e-14 here), in J's own units."""
+    model, layout, policy, _, m0, S0 = problem()
+    cost = SaturatingCost(target=[0.0, np.pi], width=0.25, angle_dims=[1])
+    x0 = policy.get_params()
+    f0, g0 = autograd.value_and_grad(expected_return)(x0, model, policy, cost, m0, S0, 12,
+                                                      layout)
+    assert np.max(np.abs(g0)) <= search_mod.DEFAULT_GTOL      # the premise: a flat start
+    r = search_from(x0, model, policy, cost, m0, S0, 12, layout, max_iter=10)
+    assert r.n_flat_iterations >= 1
+    assert r.n_iterations == 10
+    assert r.initial_f == pytest.approx(f0, rel=1e-14)
+    assert r.best_f < f0 - 1e-4
+    assert r.best_f == pytest.approx(
+        expected_return(r.best_x, model, policy, cost, m0, S0, 12, layout), rel=1e-13)
+    # the search also passes it on through optimize_policy
+    res = optimize_policy(model, policy, cost, m0, S0, 12, layout, max_iter=10, n_jobs=1)
+    assert res.n_flat_iterations >= 1 and res.value < f0 - 1e-4
+
+
+def test_a_start_that_is_not_flat_is_searched_unscaled():
+    model, layout, policy, cost, m0, S0 = problem()
+    r = search_from(policy.get_params(), model, policy, cost, m0, S0, 12, layout, max_iter=5)
+    assert r.n_flat_iterations == 0

@@ -597,7 +597,7 @@ class PilcoAgent:
             "opt_value": res.value, "opt_initial_value": res.initial_value,
             "opt_iterations": res.n_iterations, "opt_evaluations": res.n_evaluations,
             "opt_success": res.success, "opt_message": res.message,
-            "opt_nan_backoffs": res.n_nan_backoffs,
+            "opt_nan_backoffs": res.n_nan_backoffs, "opt_flat_iterations": res.n_flat_iterations,
             "seconds_fit": t1 - t0, "seconds_policy": t2 - t1, "seconds_trial": t3 - t2,
             "done": bool(done),
         }

@@ -113,6 +113,7 @@ class PolicyOptimizationResult:
     n_nan_backoffs: int
     seconds: float
     n_jobs: int = 1
+    n_flat_iterations: int = 0
 
 
 @dataclass
@@ -129,6 +130,7 @@ class SearchRun:
     n_nan_backoffs: int
     success: bool
     message: str
+    n_flat_iterations: int = 0
 
 
 def search_from(x0, model, policy, cost, m0, S0, horizon: int, layout: StateLayout, *,
@@ -138,14 +140,25 @@ def search_from(x0, model, policy, cost, m0, S0, horizon: int, layout: StateLayo
     BLAS thread; the policy object is not modified. A NaN or inf objective (or a failed
     factorisation) is answered with a large value and a zero gradient so the line search backs
     off; such events are counted. ``ftol``/``gtol``: scipy's stopping tolerances (``None``:
-    :data:`DEFAULT_FTOL`, :data:`DEFAULT_GTOL` at call time). Depends only on its arguments."""
+    :data:`DEFAULT_FTOL`, :data:`DEFAULT_GTOL` at call time). Depends only on its arguments.
+
+    A flat start: if the gradient at the start already meets ``gtol`` (largest entry at most
+    ``gtol``), L-BFGS-B would stop before its first step. That happens on a saturated cost, e.g.
+    the pendubot hanging 2 m from its target under a cost of width 0.25, where every step costs
+    ``1 - 1e-14`` and J's gradient is about 1e-11: a numerical plateau, not an optimum (PILCO's
+    reference ``minimize`` has no absolute gradient test and walks off it). From such a point
+    one L-BFGS-B iteration runs on ``(J - J(x)) / |grad J(x)|_max`` (unit gradient, so its
+    first step is scale-free), and the search goes on from the best point found, again flat
+    or not, until ``max_iter`` iterations are used or a flat step finds nothing lower.
+    ``rescaled`` counts those iterations. Values and counters are in J's own units."""
     ftol = DEFAULT_FTOL if ftol is None else float(ftol)
     gtol = DEFAULT_GTOL if gtol is None else float(gtol)
     value_and_grad = autograd.value_and_grad(expected_return)
     x0 = np.array(x0, dtype=float, copy=True)
-    state = {"best_x": x0.copy(), "best_f": np.inf, "nfev": 0, "nan": 0}
+    state = {"best_x": x0.copy(), "best_f": np.inf, "best_g": None, "nfev": 0, "nan": 0}
 
-    def fun(x):
+    def objective(x):
+        """``(J, grad J)`` at ``x``, or ``None`` where J is not finite (counted)."""
         state["nfev"] += 1
         try:
             with np.errstate(all="ignore"):   # overflow at wild trial points is handled below
@@ -154,30 +167,65 @@ def search_from(x0, model, policy, cost, m0, S0, horizon: int, layout: StateLayo
             f, g = float(f), np.asarray(g, dtype=float)
         except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
             logger.debug("objective failed at a trial point (%s); backing off", exc)
-            f, g = np.nan, None
-        if not np.isfinite(f) or g is None or not np.all(np.isfinite(g)):
-            state["nan"] += 1
-            ref = state["best_f"] if np.isfinite(state["best_f"]) else 1e6
-            return abs(ref) * 10 + 1e6, np.zeros_like(x)
+            return None
+        if not np.isfinite(f) or not np.all(np.isfinite(g)):
+            return None
         if f < state["best_f"]:
-            state["best_f"], state["best_x"] = f, np.array(x, copy=True)
+            state["best_f"], state["best_x"], state["best_g"] = f, np.array(x, copy=True), g
         return f, g
 
+    def lbfgs(x_start, start, n_iter, shift=0.0, scale=1.0):
+        """L-BFGS-B from ``x_start`` on ``(J - shift) * scale``; ``start``: J and its gradient
+        at ``x_start``, already evaluated (L-BFGS-B asks for it first: answered from here)."""
+        pending = [start]
+
+        def fun(x):
+            if pending and np.array_equal(x, x_start):
+                f, g = pending.pop()
+            else:
+                pending.clear()
+                fg = objective(x)
+                if fg is None:   # a large value and no slope: the line search backs off
+                    state["nan"] += 1
+                    ref = state["best_f"] if np.isfinite(state["best_f"]) else 1e6
+                    return abs((ref - shift) * scale) * 10 + 1e6, np.zeros_like(x)
+                f, g = fg
+            return (f - shift) * scale, g * scale
+
+        res = scipy.optimize.minimize(fun, x_start, jac=True, method="L-BFGS-B",
+                                      options={"maxiter": int(n_iter), "ftol": ftol,
+                                               "gtol": gtol})
+        return res, float(res.fun) / scale + shift
+
+    n_iter, n_flat, final_f, res = 0, 0, np.inf, None
     with threadpool_limits(1, "blas"):   # tiny matrices: threads only add contention
-        first = fun(x0)                  # L-BFGS-B asks for x0 first: answered from here
+        start = objective(x0)
+        if start is None:
+            state["nan"] += 1
         initial_f = state["best_f"]
-
-        def fun_cached(x):
-            if first is not None and state["nfev"] == 1 and np.array_equal(x, x0):
-                return first
-            return fun(x)
-
-        res = scipy.optimize.minimize(fun_cached, x0, jac=True, method="L-BFGS-B",
-                                      options={"maxiter": int(max_iter), "ftol": float(ftol),
-                                               "gtol": float(gtol)})
-    return SearchRun(state["best_x"], float(state["best_f"]), float(initial_f), float(res.fun),
-                     int(res.nit), state["nfev"], state["nan"], bool(res.success),
-                     str(res.message))
+        while start is not None and n_iter < max_iter:
+            f_start, g_start = start
+            g_max = float(np.max(np.abs(g_start)))
+            flat = 0.0 < g_max <= gtol
+            if not flat:
+                res, final_f = lbfgs(state["best_x"], start, max_iter - n_iter)
+                n_iter += int(res.nit)
+                break
+            logger.debug("flat start (|grad J|_max = %.2e <= gtol): one iteration on J "
+                         "rescaled to a unit gradient", g_max)
+            res, final_f = lbfgs(state["best_x"], start, 1, f_start, 1.0 / g_max)
+            n_iter += max(int(res.nit), 1)
+            n_flat += 1
+            if not state["best_f"] < f_start:    # nothing lower: a true plateau here
+                break
+            start = (state["best_f"], state["best_g"])
+    if res is None:
+        return SearchRun(state["best_x"], float(state["best_f"]), float(initial_f),
+                         float(state["best_f"]), 0, state["nfev"], state["nan"], False,
+                         "the objective is not finite at the start", 0)
+    return SearchRun(state["best_x"], float(state["best_f"]), float(initial_f), float(final_f),
+                     n_iter, state["nfev"], state["nan"], bool(res.success), str(res.message),
+                     n_flat)
 
 
 def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayout, *,
@@ -222,6 +270,7 @@ def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayo
     n_iter = sum(r.n_iterations for r in runs)
     n_eval = sum(r.n_evaluations for r in runs)
     n_nan = sum(r.n_nan_backoffs for r in runs)
+    n_flat = sum(r.n_flat_iterations for r in runs)
     restart_values = [r.final_f for r in runs]
     initial_value = runs[0].initial_f if np.isfinite(runs[0].initial_f) else float("nan")
     if not np.isfinite(runs[best].best_f):
@@ -229,9 +278,10 @@ def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayo
         return PolicyOptimizationResult(starts[0], float("nan"), initial_value, n_iter, n_eval,
                                         False, "the objective was never finite; policy "
                                         "unchanged", restart_values, n_nan,
-                                        time.perf_counter() - t0, workers)
+                                        time.perf_counter() - t0, workers, n_flat)
     x = runs[best].best_x
     policy.set_params(x)
     return PolicyOptimizationResult(x.copy(), float(runs[best].best_f), initial_value, n_iter,
                                     n_eval, any(r.success for r in runs), runs[best].message,
-                                    restart_values, n_nan, time.perf_counter() - t0, workers)
+                                    restart_values, n_nan, time.perf_counter() - t0, workers,
+                                    n_flat)
