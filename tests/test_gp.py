@@ -511,3 +511,20 @@ def test_moment_kernel_is_predict_moments_and_an_override_is_traced():
             M, V, C = super().predict_moments(m, S)
             return M + 1.0, V, C
     assert Shifted().moment_kernel() is None
+
+
+def test_fit_in_worker_processes_gives_the_serial_fit_bit_for_bit(monkeypatch):
+    """Above ``parallel_fit_min_points`` the (output, start) runs go to worker processes;
+    the restarts are drawn in the caller, so the hyper-parameters cannot depend on it."""
+    rng = np.random.default_rng(5)
+    N = GPModel.parallel_fit_min_points + 10
+    X = rng.normal(size=(N, 2))
+    Y = np.column_stack([np.sin(X[:, 0]), X[:, 0] * X[:, 1]]) + 0.05 * rng.normal(size=(N, 2))
+    fits = {}
+    for jobs in ("1", "2"):
+        monkeypatch.setenv("PILCO_N_JOBS", jobs)
+        fits[jobs] = GPModel(max_iter=30).fit(X, Y, rng=np.random.default_rng(3))
+    assert fits["1"].fit_info["fit_workers"] == 1 and fits["2"].fit_info["fit_workers"] == 2
+    for name in ("lengthscales", "signal_variance", "noise_variance"):
+        np.testing.assert_array_equal(getattr(fits["1"], name), getattr(fits["2"], name))
+    assert fits["1"].fit_info["objective_per_run"] == fits["2"].fit_info["objective_per_run"]
