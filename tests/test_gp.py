@@ -515,16 +515,30 @@ def test_moment_kernel_is_predict_moments_and_an_override_is_traced():
 
 def test_fit_in_worker_processes_gives_the_serial_fit_bit_for_bit(monkeypatch):
     """Above ``parallel_fit_min_points`` the (output, start) runs go to worker processes;
-    the restarts are drawn in the caller, so the hyper-parameters cannot depend on it."""
-    rng = np.random.default_rng(5)
-    N = GPModel.parallel_fit_min_points + 10
-    X = rng.normal(size=(N, 2))
-    Y = np.column_stack([np.sin(X[:, 0]), X[:, 0] * X[:, 1]]) + 0.05 * rng.normal(size=(N, 2))
+    the restarts are drawn in the caller, so the hyper-parameters must not depend on the
+    worker count (fails if a worker draws its own start). Whether a sum depends on memory
+    alignment shows only at some data and allocator states (an einsum in the likelihood did,
+    on 150 pendulum transitions of ``benchmarks/bench_gp_fit.py``): not reliably testable."""
+    import gymnasium as gym
+
+    import pilco_agent  # noqa: F401  (registers the envs)
+    env = gym.make("pilco/PendulumODE-v0")
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    X, Y = [], []
+    for _ in range(GPModel.parallel_fit_min_points + 10):
+        u = rng.uniform(-2.5, 2.5, 1)
+        nxt, _, terminated, truncated, _ = env.step(u)
+        X.append(np.r_[obs[0], np.sin(obs[1]), np.cos(obs[1]), u])
+        Y.append(nxt - obs)
+        obs = env.reset()[0] if terminated or truncated else nxt
+    X, Y = np.array(X), np.array(Y)
     fits = {}
     for jobs in ("1", "2"):
         monkeypatch.setenv("PILCO_N_JOBS", jobs)
-        fits[jobs] = GPModel(max_iter=30).fit(X, Y, rng=np.random.default_rng(3))
+        fits[jobs] = GPModel().fit(X, Y, rng=np.random.default_rng(3))
     assert fits["1"].fit_info["fit_workers"] == 1 and fits["2"].fit_info["fit_workers"] == 2
     for name in ("lengthscales", "signal_variance", "noise_variance"):
         np.testing.assert_array_equal(getattr(fits["1"], name), getattr(fits["2"], name))
     assert fits["1"].fit_info["objective_per_run"] == fits["2"].fit_info["objective_per_run"]
+

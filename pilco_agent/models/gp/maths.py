@@ -167,7 +167,11 @@ def nlml_and_grad(theta, X, y, D2raw, floor):
     Wm = iK - np.outer(alpha, alpha)                             # d value / dK = W / 2
     WK = Wm * Kf
     grad = np.empty_like(theta)
-    grad[:D] = 0.5 * np.einsum("nk,dnk->d", WK, D2)              # dK/dlog ell_d = Kf * D2_d
+    # dK/dlog ell_d = Kf * D2_d, summed over the [N*N] entries as rows of an [N*N, D] array:
+    # the sum runs row after row in a fixed order. The einsum, a GEMV or a sum along the
+    # contiguous axis group their terms by the arrays' memory alignment (SIMD), so the same fit
+    # in a worker process differed from this one's by 1e-13
+    grad[:D] = 0.5 * np.multiply(D2.reshape(D, -1).T, WK.reshape(-1, 1), order="C").sum(axis=0)
     grad[D] = WK.sum()                                           # dK/dlog sf = 2 Kf
     grad[D + 1] = np.trace(Wm) * sn2_free                        # dK/dlog sn = 2 sn^2 I
     return value, grad, n_jit

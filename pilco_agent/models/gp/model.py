@@ -286,12 +286,15 @@ class GPModel(DynamicsModel):
         settings = (self.max_iter, self.snr_penalty, self.noise_floor,
                     (self.penalty_power, self.penalty_ls, self.penalty_snr))
         workers = self._fit_workers(N, len(tasks))
+        # contiguous columns: a worker receives a contiguous copy, and BLAS may sum a strided
+        # column in another order (1e-12 apart), so the serial path gets the same layout
+        ys = [np.ascontiguousarray(Y[:, a]) for a in range(E)]
         if workers == 1:
-            runs = [_fit_run(X, Y[:, a], log_std_x, start, settings) for a, _, start in tasks]
+            runs = [_fit_run(X, ys[a], log_std_x, start, settings) for a, _, start in tasks]
         else:
             from joblib import Parallel, delayed
             runs = Parallel(n_jobs=workers, backend="loky")(
-                delayed(_fit_run)(X, Y[:, a], log_std_x, start, settings)
+                delayed(_fit_run)(X, ys[a], log_std_x, start, settings)
                 for a, _, start in tasks)
         ell, sf2, sn2 = np.empty((E, D)), np.empty(E), np.empty(E)
         nlml, objective, per_run, messages = [], [], [], []
@@ -311,7 +314,7 @@ class GPModel(DynamicsModel):
             sn2[a] = np.exp(2 * theta[D + 1]) + floor
             with threadpool_limits(limits=1 if N <= 2000 else None, user_api="blas"):
                 D2raw = (X.T[:, :, None] - X.T[:, None, :]) ** 2
-                nlml.append(float(nlml_and_grad(theta, X, Y[:, a], D2raw, floor)[0]))
+                nlml.append(float(nlml_and_grad(theta, X, ys[a], D2raw, floor)[0]))
             objective.append(fval)
             messages.append(f"output {a}: {best['message']}")
         blas_limit = 1 if N <= 2000 else None
