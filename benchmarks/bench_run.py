@@ -16,7 +16,8 @@ ratio of medians against the first configuration measured in the same invocation
 Configurations: ``new`` = the library defaults as they are; ``old`` = the defaults before
 issue 16 (policy-search restarts serial, scipy's L-BFGS-B tolerances, the exact GP with its
 old fit settings); ``s6`` = today's defaults but scipy's ``ftol`` after the first success too
-(the defaults before ``opt_ftol_solved``); all recreated through public settings so that
+(the defaults before ``opt_ftol_solved``); ``cap30`` = today's defaults with
+``opt_max_iter_solved=30``; all recreated through public settings so that
 they can run interleaved under the same load. The machine is shared: compare only figures of
 one invocation.
 """
@@ -37,7 +38,10 @@ NEW = {"search": {}, "dynamics": None, "dynamics_kwargs": None, "agent_kwargs": 
 #: the defaults at the end of session 6: scipy's ftol also after the first success
 S6 = {"search": {}, "dynamics": None, "dynamics_kwargs": None,
       "agent_kwargs": {"opt_ftol_solved": SCIPY_FTOL}}
-CONFIGS = {"old": OLD, "new": NEW, "s6": S6}
+#: the defaults with 30 L-BFGS iterations per search once a trial has succeeded
+CAP30 = {"search": {}, "dynamics": None, "dynamics_kwargs": None,
+         "agent_kwargs": {"opt_max_iter_solved": 30}}
+CONFIGS = {"old": OLD, "new": NEW, "s6": S6, "cap30": CAP30}
 
 
 def run_one(seed: int, config: str, iterations: int, dynamics: str | None,
@@ -113,7 +117,8 @@ def main():
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--parallel-runs", type=int, default=1,
                    help="runs at once (joblib loky workers); 1: in this process")
-    p.add_argument("--configs", default="new", help="comma-separated: new, old, s6 (interleaved "
+    p.add_argument("--configs", default="new",
+                   help="comma-separated: new, old, s6, cap30 (interleaved "
                    "per seed in this order)")
     p.add_argument("--dynamics", default=None, help="override the dynamics alias")
     p.add_argument("--n-jobs", type=int, default=None,

@@ -296,6 +296,34 @@ def test_searches_after_the_first_success_use_opt_ftol_solved(monkeypatch):
     assert PilcoAgent("linear", make_env()).settings["opt_ftol_solved"] == 1e-6
 
 
+def test_searches_after_the_first_success_get_opt_max_iter_solved(monkeypatch):
+    """``opt_max_iter_solved`` replaces ``opt_max_iter`` from the iteration after the first
+    success on; by default it is ``opt_max_iter``."""
+    import pilco_agent.agent.agent as agent_module
+    real = agent_module.optimize_policy
+    for cap, expected in ((2, [3, 3, 2, 2]), (None, [3, 3, 3, 3])):
+        seen, outcomes = [], iter([False, True, False, True])
+
+        def spy(*args, seen=seen, **kwargs):
+            seen.append(kwargs["max_iter"])
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(agent_module, "optimize_policy", spy)
+        monkeypatch.setattr(PilcoAgent, "_success",
+                            lambda self, trial, outcomes=outcomes: (next(outcomes), None))
+        a = PilcoAgent("linear", make_env(), seed=0, horizon=5, opt_max_iter=3,
+                       opt_max_iter_solved=cap, dynamics_kwargs={"n_restarts": 0, "max_iter": 20})
+        a.learn(n_iterations=4)
+        assert seen == expected
+        assert a.settings["opt_max_iter_solved"] == (3 if cap is None else cap)
+
+
+@pytest.mark.parametrize("bad", [0, -3, 2.5, "many"])
+def test_bad_opt_max_iter_solved_is_refused(bad):
+    with pytest.raises(ValueError, match="opt_max_iter_solved"):
+        PilcoAgent("linear", opt_max_iter_solved=bad)
+
+
 @pytest.mark.parametrize("bad", [-1e-6, 1.0, float("nan"), "loose", True])
 def test_bad_opt_ftol_solved_is_refused(bad):
     with pytest.raises(ValueError, match="opt_ftol_solved"):

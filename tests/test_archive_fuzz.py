@@ -110,9 +110,10 @@ def test_missing_file_is_file_not_found(tmp_path):
 
 def test_archive_without_the_later_settings_loads_with_their_earlier_behaviour(
         tmp_path_factory):
-    """An archive written before ``action_repeat``, ``start_distribution`` and
-    ``opt_ftol_solved`` existed loads with what every agent did then (scipy's ftol after a
-    success, too), not with today's defaults."""
+    """An archive written before ``action_repeat``, ``start_distribution``,
+    ``opt_ftol_solved`` and ``opt_max_iter_solved`` existed loads with what every agent did
+    then (scipy's ftol and ``opt_max_iter`` after a success, too), not with today's
+    defaults."""
     from pilco_agent.agent.state import LATER_SETTINGS
     from pilco_agent.rollout.search import DEFAULT_FTOL
     meta = base_meta()
@@ -121,6 +122,7 @@ def test_archive_without_the_later_settings_loads_with_their_earlier_behaviour(
     a = load_bytes(tmp_path_factory, pack(meta))
     assert a.settings["opt_ftol_solved"] == DEFAULT_FTOL
     assert a.settings["action_repeat"] == 1 and a.settings["start_distribution"] == "task"
+    assert a.settings["opt_max_iter_solved"] == a.settings["opt_max_iter"]
     assert load_bytes(tmp_path_factory, base_bytes()).settings["opt_ftol_solved"] == 1e-6
 
 

@@ -157,7 +157,8 @@ class PilcoAgent:
         before that scipy's 2.2e-9: a search that escapes the initial plateau often crawls
         along it first, while after a success the searches polish a policy that already
         works and gain < 0.2 in J over 100 iterations, ``benchmarks/bench_search_trace.py``),
-        exploration (``b`` of eq. 3.10, 0), discount (1).
+        opt_max_iter_solved (the L-BFGS iterations once a trial has succeeded; default
+        opt_max_iter's value), exploration (``b`` of eq. 3.10, 0), discount (1).
 
     Seeding: ``seed`` (an int, or ``None`` for fresh OS entropy kept as ``seed_entropy``)
     seeds the agent's generator ``rng``, from which every trial's reset seed and random
@@ -178,8 +179,8 @@ class PilcoAgent:
                  extra_initial_states=None, n_random_trials=None, n_iterations=None,
                  evaluation=None, eps_eval=None, horizon_extension=None, max_horizon=None,
                  trial_steps=None, opt_max_iter=None, opt_restarts=None,
-                 opt_ftol_solved=None, exploration=None, discount=None, action_repeat=None,
-                 start_distribution=None,
+                 opt_ftol_solved=None, opt_max_iter_solved=None, exploration=None,
+                 discount=None, action_repeat=None, start_distribution=None,
                  seed: int | None = None, verbose: int = 0,
                  tensorboard_log: str | None = None):
         if task is not None and not isinstance(task, TaskSpec):
@@ -190,7 +191,8 @@ class PilcoAgent:
                      horizon_extension=horizon_extension, max_horizon=max_horizon,
                      trial_steps=trial_steps, opt_max_iter=opt_max_iter,
                      opt_restarts=opt_restarts, opt_ftol_solved=opt_ftol_solved,
-                     exploration=exploration, discount=discount, action_repeat=action_repeat,
+                     opt_max_iter_solved=opt_max_iter_solved, exploration=exploration,
+                     discount=discount, action_repeat=action_repeat,
                      start_distribution=start_distribution)
         self._explicit: dict[str, Any] = {k: check_setting(k, v) for k, v in given.items()
                                           if v is not None}
@@ -551,7 +553,7 @@ class PilcoAgent:
             self.policy.initialize(self.rng, **self._policy_init_kwargs())
         m0, S0 = self._starts()
         res = optimize_policy(model, self.policy, self.cost, m0, S0, self.horizon, self.layout,
-                              max_iter=s["opt_max_iter"],
+                              max_iter=s["opt_max_iter_solved" if self.solved else "opt_max_iter"],
                               n_restarts=0 if self.solved else s["opt_restarts"],
                               ftol=s["opt_ftol_solved"] if self.solved else None,
                               exploration=s["exploration"], discount=s["discount"],
@@ -695,6 +697,8 @@ class PilcoAgent:
                     tensorboard_log=meta["tensorboard_log"])
         agent.settings = {k: check_setting(k, meta["settings"].get(k, LATER_SETTINGS.get(k)))
                           for k in SETTING_DEFAULTS}
+        if agent.settings["opt_max_iter_solved"] is None:      # written before it existed
+            agent.settings["opt_max_iter_solved"] = agent.settings["opt_max_iter"]
         agent.dynamics_spec, agent.dynamics_kwargs = dyn_spec, dict(dyn["kwargs"])
         agent.seed_entropy = int(meta["seed_entropy"])
         agent.rng.bit_generator.state = meta["rng_state"]

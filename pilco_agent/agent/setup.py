@@ -173,6 +173,7 @@ def resolve_settings(explicit: dict, defaults: dict, task: TaskSpec | None,
         notes = () if warning is None else (warning,)
         settings["horizon"] = check_setting("horizon", steps)
     settings.setdefault("max_horizon", int(math.ceil(1.5 * settings["horizon"])))
+    settings.setdefault("opt_max_iter_solved", settings["opt_max_iter"])
     if settings["max_horizon"] < settings["horizon"]:
         raise ValueError(f"max_horizon ({settings['max_horizon']}) must be at least the "
                          f"horizon ({settings['horizon']})")

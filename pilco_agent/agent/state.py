@@ -32,13 +32,14 @@ class StateError(ValueError):
 SETTING_DEFAULTS: dict[str, Any] = {
     "horizon": None, "max_horizon": None, "n_random_trials": 1, "n_iterations": 10,
     "evaluation": "fixed", "eps_eval": 0.1, "horizon_extension": 0.5, "trial_steps": "initial",
-    "opt_max_iter": 100, "opt_restarts": 1, "opt_ftol_solved": 1e-6, "exploration": 0.0,
+    "opt_max_iter": 100, "opt_restarts": 1, "opt_ftol_solved": 1e-6,
+    "opt_max_iter_solved": None, "exploration": 0.0,
     "discount": 1.0, "action_repeat": 1, "start_distribution": "task",
 }
 #: settings added after archive format 2 first shipped: a stored state without them gets
 #: these values (what every agent did before they existed)
 LATER_SETTINGS: dict[str, Any] = {"action_repeat": 1, "start_distribution": "task",
-                                  "opt_ftol_solved": DEFAULT_FTOL}
+                                  "opt_ftol_solved": DEFAULT_FTOL, "opt_max_iter_solved": None}
 TRIAL_STEPS_WORDS = ("initial", "horizon")
 #: ``start_distribution``: ``"task"`` (the declared start, else the observed starts' mean with
 #: ``1e-2 I``) or ``"observed"`` (mean and covariance of the observed starts)
@@ -84,6 +85,8 @@ def check_setting(name: str, value) -> Any:
         return value
     if name in ("opt_max_iter", "opt_restarts"):
         return _int(name, value, 0)
+    if name == "opt_max_iter_solved":     # None: opt_max_iter also after a success
+        return None if value is None else _int(name, value, 1)
     if name == "opt_ftol_solved":
         if not _is_num(value) or not 0 <= value < 1:
             raise ValueError(f"opt_ftol_solved must be a number in [0, 1) (L-BFGS-B's relative "
