@@ -10,6 +10,8 @@ the final model and policy, prints:
 * the predicted state covariance's eigenvalues and the expected cost along the rollout;
 * ``J(x + t d) - J(x)`` for ``t`` in ``[-4e-6, 4e-6]`` along a random unit direction ``d``,
   for planning horizons 20 to the agent's: smooth (linear at this scale) or not;
+* per rollout step, how far the predicted state, the action's moments and the cost along
+  that line are from smooth (the residual of a quadratic fit in ``t``);
 * central finite differences of J against the analytic directional derivative.
 
     python benchmarks/bench_objective_noise.py [--seed 4] [--iterations 5]
@@ -62,6 +64,23 @@ def main():
         args = (ag.model, p, ag.cost, m0, S0, H, ag.layout, 0.0, 1.0)
         J = np.array([expected_return(x + t * d, *args) for t in ts])
         print(f"  H {H:3d}: {' '.join(f'{v:+.1e}' for v in J - J[4])}")
+    print("where the noise starts: per step, the largest residual of a quadratic fit in t,")
+    print("relative to the largest value (1e-16 would be round-off)")
+    print("  step  state mean  state cov  action mean  action var  cost")
+    trs = []
+    for t in ts:
+        p.set_params(x + t * d)
+        trs.append(rollout(ag.model, p, ag.cost, *ag.start_distribution(), ag.horizon,
+                           ag.layout))
+    p.set_params(x)
+    fit = np.vstack([np.ones_like(ts), ts, ts ** 2]).T
+    for k in range(0, ag.horizon, 6):
+        row = []
+        for name in ("means", "covs", "action_means", "action_covs", "cost_mean"):
+            v = np.array([getattr(tr, name)[k] for tr in trs]).reshape(len(ts), -1)
+            res = v - fit @ np.linalg.lstsq(fit, v, rcond=None)[0]
+            row.append(np.max(np.abs(res)) / (np.max(np.abs(v)) + 1e-300))
+        print(f"  {k + 1:4d} " + "  ".join(f"{r:9.1e}" for r in row))
     args = (ag.model, p, ag.cost, m0, S0, ag.horizon, ag.layout, 0.0, 1.0)
     _, g = autograd.value_and_grad(expected_return)(x, *args)
     print(f"directional derivative at H = {ag.horizon}: analytic {g @ d:.4g}; central FD:")
