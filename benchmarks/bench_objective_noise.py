@@ -12,6 +12,8 @@ the final model and policy, prints:
   for planning horizons 20 to the agent's: smooth (linear at this scale) or not;
 * per rollout step, how far the predicted state, the action's moments and the cost along
   that line are from smooth (the residual of a quadratic fit in ``t``);
+* the policy's variance against the size of the terms it is the difference of (the round-off
+  to expect in it);
 * central finite differences of J against the analytic directional derivative.
 
     python benchmarks/bench_objective_noise.py [--seed 4] [--iterations 5]
@@ -81,6 +83,21 @@ def main():
             res = v - fit @ np.linalg.lstsq(fit, v, rcond=None)[0]
             row.append(np.max(np.abs(res)) / (np.max(np.abs(v)) + 1e-300))
         print(f"  {k + 1:4d} " + "  ".join(f"{r:9.1e}" for r in row))
+    # the policy's variance V = beta^T Q beta - M^2 as a difference of large terms: the
+    # round-off to expect in V is about eps |beta|^T Q |beta| / V
+    from pilco_agent.models.gp import fast
+    from pilco_agent.moments import angle_features_forward
+    pi = np.array(ag.layout.policy_inputs)
+    angles = [int(i) for i in ag.layout.angle_dims]
+    print("policy variance: step, V, |beta|^T Q |beta|, expected relative round-off of V")
+    for k in (0, 10, 20, 30, 40):
+        m, S = ag.start_distribution() if k == 0 else (tr.means[k - 1], tr.covs[k - 1])
+        mz, Sz, _, _ = angle_features_forward(np.asarray(m), np.asarray(S), angles)
+        _, V, _, c = fast.se_forward(mz[pi], Sz[np.ix_(pi, pi)], Z, beta, ell, np.ones(1), None,
+                                     keep=True)
+        big = np.abs(beta[0]) @ c["Q"][0] @ np.abs(beta[0])
+        rel = np.finfo(float).eps * big / V[0, 0]
+        print(f"  {k + 1:4d} {V[0, 0]:10.3g} {big:10.3g} {rel:10.1e}")
     args = (ag.model, p, ag.cost, m0, S0, ag.horizon, ag.layout, 0.0, 1.0)
     _, g = autograd.value_and_grad(expected_return)(x, *args)
     print(f"directional derivative at H = {ag.horizon}: analytic {g @ d:.4g}; central FD:")
