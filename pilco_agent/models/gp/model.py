@@ -114,8 +114,8 @@ class GPModel(DynamicsModel):
       The ``E x (n_restarts + 1)`` runs are independent: from ``parallel_fit_min_points`` (150)
       points on they run in worker processes (joblib's ``loky``; as many as
       :func:`~pilco_agent.rollout.search.resolve_n_jobs` gives: ``PILCO_N_JOBS``, else the idle
-      cores), with the same result bit for bit (1.85x faster on 2 idle cores at N = 300, E = 2:
-      3.5 s against 6.5 s, ``fit_info["fit_workers"]``).
+      cores), with the same result bit for bit (1.3-1.9x faster on 2 idle cores,
+      ``benchmarks/bench_gp_fit.py``; ``fit_info["fit_workers"]``).
     * Noise floor: the noise variance of output ``a`` is ``sn_a^2 + noise_floor * s_a`` with
       ``s_a`` the target scale (``var(Y[:, a])``, or its second moment for a constant column, or
       1 for an all-zero one), so duplicate points never make ``K + sn^2 I`` singular.
