@@ -318,7 +318,7 @@ def test_searches_after_the_first_success_get_opt_max_iter_solved(monkeypatch):
         assert a.settings["opt_max_iter_solved"] == (3 if cap is None else cap)
 
 
-@pytest.mark.parametrize("bad", [0, -3, 2.5, "many"])
+@pytest.mark.parametrize("bad", [-3, 2.5, "many", True])
 def test_bad_opt_max_iter_solved_is_refused(bad):
     with pytest.raises(ValueError, match="opt_max_iter_solved"):
         PilcoAgent("linear", opt_max_iter_solved=bad)

@@ -86,7 +86,7 @@ def check_setting(name: str, value) -> Any:
     if name in ("opt_max_iter", "opt_restarts"):
         return _int(name, value, 0)
     if name == "opt_max_iter_solved":     # None: opt_max_iter also after a success
-        return None if value is None else _int(name, value, 1)
+        return None if value is None else _int(name, value, 0)
     if name == "opt_ftol_solved":
         if not _is_num(value) or not 0 <= value < 1:
             raise ValueError(f"opt_ftol_solved must be a number in [0, 1) (L-BFGS-B's relative "
