@@ -48,7 +48,7 @@ def check_se_hypers(lengthscales, signal_variance, noise_variance, D: int, E: in
 
 def _bounds_and_start(log_std_x, y, noise_floor):
     """``(theta0, lo, hi, floor)`` of one output: the default start ``[log std(X), log std(y),
-    log std(y)/10]``, the box of +-15 around it and the noise floor."""
+    log(std(y) / 10)]``, the box of +-15 around it and the noise floor."""
     scale = target_scale(y)
     theta0 = np.concatenate([log_std_x, [0.5 * np.log(scale), 0.5 * np.log(scale / 100)]])
     lo = np.concatenate([log_std_x - 15.0, [0.5 * np.log(scale) - 15.0] * 2])
@@ -286,8 +286,7 @@ class GPModel(DynamicsModel):
         settings = (self.max_iter, self.snr_penalty, self.noise_floor,
                     (self.penalty_power, self.penalty_ls, self.penalty_snr))
         workers = self._fit_workers(N, len(tasks))
-        # contiguous columns: a worker receives a contiguous copy, and BLAS may sum a strided
-        # column in another order (1e-12 apart), so the serial path gets the same layout
+        # contiguous columns on both paths (a worker receives contiguous copies)
         ys = [np.ascontiguousarray(Y[:, a]) for a in range(E)]
         if workers == 1:
             runs = [_fit_run(X, ys[a], log_std_x, start, settings) for a, _, start in tasks]
