@@ -150,7 +150,8 @@ def search_from(x0, model, policy, cost, m0, S0, horizon: int, layout: StateLayo
     one L-BFGS-B iteration runs on ``(J - J(x)) / |grad J(x)|_max`` (unit gradient, so its
     first step is scale-free), and the search goes on from the best point found, again flat
     or not, until ``max_iter`` iterations are used or a flat step finds nothing lower.
-    ``rescaled`` counts those iterations. Values and counters are in J's own units."""
+    ``n_flat_iterations`` counts those iterations (each counts as one iteration even when
+    its line search made none, so the loop ends). Values and counters are in J's own units."""
     ftol = DEFAULT_FTOL if ftol is None else float(ftol)
     gtol = DEFAULT_GTOL if gtol is None else float(gtol)
     value_and_grad = autograd.value_and_grad(expected_return)

@@ -297,6 +297,8 @@ class GPModel(DynamicsModel):
                 for a, _, start in tasks)
         ell, sf2, sn2 = np.empty((E, D)), np.empty(E), np.empty(E)
         nlml, objective, per_run, messages = [], [], [], []
+        blas_limit = 1 if N <= 2000 else None
+        D2raw = (X.T[:, :, None] - X.T[:, None, :]) ** 2
         jitter_fit = sum(run["jitter"] for run in runs)
         for a in range(E):
             mine = [(r, run) for (b, r, _), run in zip(tasks, runs, strict=True) if b == a]
@@ -311,12 +313,10 @@ class GPModel(DynamicsModel):
             ell[a] = np.exp(theta[:D])
             sf2[a] = np.exp(2 * theta[D])
             sn2[a] = np.exp(2 * theta[D + 1]) + floor
-            with threadpool_limits(limits=1 if N <= 2000 else None, user_api="blas"):
-                D2raw = (X.T[:, :, None] - X.T[:, None, :]) ** 2
+            with threadpool_limits(limits=blas_limit, user_api="blas"):
                 nlml.append(float(nlml_and_grad(theta, X, ys[a], D2raw, floor)[0]))
             objective.append(fval)
             messages.append(f"output {a}: {best['message']}")
-        blas_limit = 1 if N <= 2000 else None
         with threadpool_limits(limits=blas_limit, user_api="blas"):
             jitter = self._set_state(X.copy(), Y.copy(), ell, sf2, sn2)
         self.fit_info = {"nlml": nlml, "objective": objective, "objective_per_run": per_run,
