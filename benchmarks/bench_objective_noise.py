@@ -16,7 +16,8 @@ the final model and policy, prints:
   to expect in it);
 * central finite differences of J against the analytic directional derivative.
 
-    python benchmarks/bench_objective_noise.py [--seed 4] [--iterations 5]
+    python benchmarks/bench_objective_noise.py [--seed 4] [--iterations 5] [--save A.zip]
+    python benchmarks/bench_objective_noise.py --load A.zip   (the same state, other code)
 """
 from __future__ import annotations
 
@@ -35,9 +36,17 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=4)
     ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--save", help="write the learned agent's archive here")
+    ap.add_argument("--load", help="analyse this archive instead of learning")
     a = ap.parse_args()
-    ag = PilcoAgent("rbf", gym.make("pilco/PendulumODE-v0"), seed=a.seed)
-    ag.learn(n_iterations=a.iterations)
+    env = gym.make("pilco/PendulumODE-v0")
+    if a.load:
+        ag = PilcoAgent.load(a.load, env)
+    else:
+        ag = PilcoAgent("rbf", env, seed=a.seed)
+        ag.learn(n_iterations=a.iterations)
+    if a.save:
+        ag.save(a.save)
     print(f"seed {a.seed}, {a.iterations} iterations, N = {len(ag.buffer)}, planning horizon "
           f"{ag.horizon}")
     for r in ag.history:

@@ -542,3 +542,84 @@ def test_fit_in_worker_processes_gives_the_serial_fit_bit_for_bit(monkeypatch):
         np.testing.assert_array_equal(getattr(fits["1"], name), getattr(fits["2"], name))
     assert fits["1"].fit_info["objective_per_run"] == fits["2"].fit_info["objective_per_run"]
 
+
+
+# ---------------------------------------------------------------------------------------------
+# the variance without cancellation (session 9): large basis weights, a narrow input
+# ---------------------------------------------------------------------------------------------
+def _policy_like_case(seed=0, s_scale=1e-5):
+    """An RBF policy's regime (the seed-4 pendulum run of session 8): 12 clustered centres,
+    weights beta = (K + 1e-4 I)^-1 y of size 1e3-1e4 for targets of size 1, a narrow input
+    distribution. Two outputs, so that the cross pair (a != b) is covered too."""
+    rng = np.random.default_rng(seed)
+    N, D, E = 12, 3, 2
+    X = 0.3 * rng.standard_normal((N, D))
+    ell = np.array([[1.9, 4.3, 10.7], [2.5, 3.0, 8.0]])
+    beta = np.stack([np.linalg.solve(se_kernel(X, X, ell[a], 1.0) + 1e-4 * np.eye(N),
+                                     2.0 * rng.standard_normal(N)) for a in range(E)])
+    A = rng.standard_normal((D, D))
+    S = s_scale * (A @ A.T + 0.1 * np.eye(D))
+    m = X.mean(axis=0) + 0.05 * rng.standard_normal(D)
+    return m, S, X, beta, ell, np.ones(E)
+
+
+def _mean_function_variance_mp(m, S, X, beta, ell, digits=50):
+    """Var[f(x)] of f = sum_i beta_ai k_a(X_i, x) at ``digits`` digits (mpmath): each
+    E[k_a(X_i, x) k_b(X_j, x)] by completing the square in x (an independent derivation:
+    product of two Gaussians in x, then its expectation under N(m, S))."""
+    import mpmath as mp
+
+    mp.mp.dps = digits
+    E, D = ell.shape
+    N = X.shape[0]
+    mm, SS = mp.matrix(m.tolist()), mp.matrix(S.tolist())
+    Xs = [mp.matrix(X[i].tolist()) for i in range(N)]
+    I = mp.eye(D)
+
+    def gauss_mean(P, c):
+        """E[exp(-1/2 (x - c)^T P (x - c))], x ~ N(m, S)."""
+        d = mm - c
+        return mp.det(I + SS * P) ** -0.5 * mp.exp(-0.5 * (d.T * mp.inverse(mp.inverse(P) + SS) * d)[0])
+
+    iL = [mp.diag([mp.mpf(1) / mp.mpf(float(v)) ** 2 for v in ell[a]]) for a in range(E)]
+    M = [mp.fsum(mp.mpf(float(beta[a, i])) * gauss_mean(iL[a], Xs[i]) for i in range(N))
+         for a in range(E)]
+    V = np.empty((E, E))
+    for a in range(E):
+        for b in range(E):
+            P = iL[a] + iL[b]
+            iP = mp.inverse(P)
+            total = mp.mpf(0)
+            for i in range(N):
+                for j in range(N):
+                    c = iP * (iL[a] * Xs[i] + iL[b] * Xs[j])
+                    kappa = ((Xs[i].T * iL[a] * Xs[i])[0] + (Xs[j].T * iL[b] * Xs[j])[0]
+                             - (c.T * P * c)[0])
+                    total += (mp.mpf(float(beta[a, i])) * mp.mpf(float(beta[b, j]))
+                              * mp.exp(-0.5 * kappa) * gauss_mean(P, c))
+            V[a, b] = float(total - M[a] * M[b])
+    return V
+
+
+@pytest.mark.parametrize("s_scale", [1e-5, 1e-2])
+def test_variance_of_large_weights_matches_50_digit_arithmetic(s_scale):
+    """V = beta^T Q beta - M^2 loses 5+ digits to cancellation here (its terms are 1e6-1e9
+    times V); se_moments must keep 10. Session 8's pendulum searches failed on this noise."""
+    m, S, X, beta, ell, sf2 = _policy_like_case(0, s_scale)
+    _, V, _ = se_moments(m, S, X, beta, ell, sf2)
+    V_exact = _mean_function_variance_mp(m, S, X, beta, ell)
+    big = np.abs(beta) @ se_kernel(X, X, ell[0], 1.0) @ np.abs(beta).T
+    assert big.max() / np.abs(V_exact).max() > 1e5         # the cancellation is there
+    np.testing.assert_allclose(V, V_exact, rtol=1e-10, atol=1e-10 * np.abs(V_exact).max())
+
+
+def test_variance_is_smooth_in_the_input_mean_at_round_off_scale():
+    """Along m + t d with |t| <= 4e-6 the variance is a quadratic in t up to round-off
+    (relative residual 1e-12, against 1e-6 and more for the cancelling form)."""
+    m, S, X, beta, ell, sf2 = _policy_like_case(1)
+    d = np.random.default_rng(2).standard_normal(m.size)
+    ts = np.linspace(-4e-6, 4e-6, 9)
+    V = np.array([se_moments(m + t * d, S, X, beta, ell, sf2)[1].ravel() for t in ts])
+    fit = np.vstack([np.ones_like(ts), ts, ts ** 2]).T
+    resid = V - fit @ np.linalg.lstsq(fit, V, rcond=None)[0]
+    assert np.max(np.abs(resid)) <= 1e-10 * np.max(np.abs(V))

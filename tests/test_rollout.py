@@ -144,7 +144,9 @@ def test_expected_return_gradient_over_40_steps_matches_finite_differences():
     for _ in range(3):                       # directional derivatives along random directions
         v = rng.standard_normal(p.shape)
         v /= np.linalg.norm(v)
-        eps = 1e-5
+        # h = 1e-4: at 1e-5 the round-off of J (1e-13 relative, 40 steps) is already 1e-5 of
+        # the difference quotient (measured, session 9); the truncation error is 1e-7 at 1e-4
+        eps = 1e-4
         fd = (expected_return(p + eps * v, *args) - expected_return(p - eps * v, *args)) / (2 * eps)
         assert abs(fd - g @ v) <= 1e-5 * max(abs(fd), np.linalg.norm(g) * 1e-2), (fd, g @ v)
 

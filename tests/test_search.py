@@ -1,6 +1,8 @@
 """Policy search (:mod:`pilco_agent.rollout.search`): restarts in worker processes give the
 serial result bit for bit, the best search is kept, results are deterministic given the
 generator, the worker count resolves as documented, the stopping tolerances act."""
+import time
+
 import autograd
 import numpy as np
 import pytest
@@ -110,6 +112,29 @@ def test_a_loose_tolerance_stops_earlier():
     assert tight.best_f <= loose.best_f
 
 
+def _spin(seconds):
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def test_busy_cores_sample_sees_a_spinning_process():
+    """The /proc/stat sample counts a process that spins now (about one core busy more)."""
+    import multiprocessing as mp
+
+    if search_mod._busy_cores_now() is None:
+        pytest.skip("no /proc/stat on this system")
+    before = search_mod._busy_cores_now(0.2)
+    proc = mp.get_context("spawn").Process(target=_spin, args=(3.0,))
+    proc.start()
+    try:
+        time.sleep(0.8)
+        during = search_mod._busy_cores_now(0.5)
+    finally:
+        proc.join()
+    assert during >= before + 0.5 or during >= 0.8, (before, during)
+
+
 def test_n_jobs_resolution(monkeypatch):
     monkeypatch.delenv("PILCO_N_JOBS", raising=False)
     set_n_jobs(None)
@@ -118,9 +143,18 @@ def test_n_jobs_resolution(monkeypatch):
     with threadpool_limits(2, "blas"):
         assert resolve_n_jobs(None, 4) == min(search_mod._blas_threads(),
                                               search_mod._idle_cores())
-    monkeypatch.setattr(search_mod.os, "getloadavg", lambda: (1.0, 1.0, 1.0))   # idle
     monkeypatch.setattr(search_mod.os, "sched_getaffinity", lambda pid: {0, 1})
     monkeypatch.setattr(search_mod, "_blas_threads", lambda: 2)
+    # busy cores now: a sample of /proc/stat, not the load average (which still counts the
+    # workers of a search that just ended)
+    monkeypatch.setattr(search_mod.os, "getloadavg", lambda: (2.1, 2.0, 2.0))
+    monkeypatch.setattr(search_mod, "_busy_cores_now", lambda window=0.05: 0.1)   # idle now
+    assert resolve_n_jobs(None, 4) == 2
+    monkeypatch.setattr(search_mod, "_busy_cores_now", lambda window=0.05: 0.95)  # shared
+    assert resolve_n_jobs(None, 4) == 1
+    # without /proc/stat: the load average, this process counted as 1
+    monkeypatch.setattr(search_mod, "_busy_cores_now", lambda window=0.05: None)
+    monkeypatch.setattr(search_mod.os, "getloadavg", lambda: (1.0, 1.0, 1.0))   # idle
     assert resolve_n_jobs(None, 4) == 2
     monkeypatch.setattr(search_mod.os, "getloadavg", lambda: (2.1, 2.0, 2.0))   # shared
     assert resolve_n_jobs(None, 4) == 1

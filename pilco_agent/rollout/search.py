@@ -12,8 +12,9 @@ Workers (``n_jobs``): the argument, else :func:`set_n_jobs`, else the ``PILCO_N_
 environment variable, else ``"auto"``: as many as the BLAS threads this process may use
 (``threadpoolctl``: the machine's cores in a plain process, 1 inside a
 ``threadpool_limits(1)`` block or a joblib worker sharing the cores with others) and at most
-the idle cores (cores minus the 1-minute load average, this process counted as 1), so runs that
-already share the cores do not over-subscribe them. Never more workers than searches. The
+the idle cores (cores minus those busy in a 50 ms sample of ``/proc/stat``; elsewhere minus the
+1-minute load average, this process counted as 1), so runs that already share the cores do not
+over-subscribe them. Never more workers than searches. The
 worker count changes only the time, never the result.
 """
 from __future__ import annotations
@@ -68,13 +69,39 @@ def _blas_threads() -> int:
     return max(min(counts), 1) if counts else 1
 
 
+def _busy_cores_now(window: float = 0.05) -> float | None:
+    """The machine's cores busy in the next ``window`` seconds (``/proc/stat``; this process
+    sleeps meanwhile, so it is not counted), or ``None`` where that file is missing. A sample of
+    now, not the load average: the 1-minute average still counts this run's own workers of the
+    last search (session 8: a search after a parallel one went serial, 99 s instead of 62)."""
+    def read():
+        with open("/proc/stat") as fh:
+            lines = fh.read().splitlines()
+        fields = [float(v) for v in lines[0].split()[1:]]
+        n_cpus = sum(1 for line in lines if line.startswith("cpu") and line[3:4].isdigit())
+        return sum(fields), fields[3] + (fields[4] if len(fields) > 4 else 0.0), n_cpus
+    try:
+        total0, idle0, n_cpus = read()
+        time.sleep(window)
+        total1, idle1, _ = read()
+    except (OSError, ValueError, IndexError):
+        return None
+    if total1 <= total0 or n_cpus < 1:
+        return None
+    return n_cpus * (1.0 - (idle1 - idle0) / (total1 - total0))
+
+
 def _idle_cores() -> int:
-    """Cores not busy with other work: the cores minus the 1-minute load average, counting
-    this process's own load as 1 (at least 1)."""
+    """Cores not busy with other work (at least 1): the cores minus those busy now
+    (:func:`_busy_cores_now`), else minus the 1-minute load average with this process's own
+    load counted as 1."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:               # not on Linux
         cores = os.cpu_count() or 1
+    busy = _busy_cores_now()
+    if busy is not None:
+        return max(1, min(cores, int(round(cores - busy))))
     try:
         load = os.getloadavg()[0]
     except OSError:

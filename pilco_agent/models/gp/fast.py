@@ -70,15 +70,18 @@ def se_forward(m, S, X, beta, ell, sf2, iK, keep=False):
     inp = X - m
     iL = 1.0 / ell
     iL2 = iL * iL
-    # the small matrices of both parts, inverted together: B_a = I + iL_a S iL_a ([E]) and
-    # I + D_ab S D_ab ([P], D_ab = diag(dab))
+    # the small matrices of both parts, inverted together: B_a = I + T_a, T_a = iL_a S iL_a
+    # ([E]), and I + T_ab, T_ab = D_ab S D_ab ([P], D_ab = diag(dab)); their log-determinants
+    # as sums of log1p(eig T), accurate to round-off relative to T itself (slogdet's are only
+    # accurate to 1e-16 absolute, which the variance below would amplify)
     dab = np.sqrt(iL2[ia] + iL2[ib])
     dd = dab[:, :, None] * dab[:, None, :]
-    Bs = np.concatenate([S * iL[:, :, None] * iL[:, None, :], S * dd]) + eye   # [E + P, D, D]
-    iBs = np.linalg.inv(Bs)
-    logdets = np.linalg.slogdet(Bs)[1]
+    Ts = np.concatenate([S * iL[:, :, None] * iL[:, None, :], S * dd])       # [E + P, D, D]
+    iBs = np.linalg.inv(Ts + eye)
+    logdets = np.log1p(np.linalg.eigvalsh(Ts)).sum(axis=1)
     # mean and input-output covariance
-    Psi = iL[:, :, None] * iBs[:E] * iL[:, None, :]              # (S + Lambda_a)^-1
+    iB = iBs[:E]
+    Psi = iL[:, :, None] * iB * iL[:, None, :]                   # (S + Lambda_a)^-1
     inpPsi = inp @ Psi                                           # [E, N, D]
     q = sf2[:, None] * np.exp(-0.5 * logdets[:E, None] - 0.5 * np.einsum("enf,nf->en", inpPsi, inp))
     bq = beta * q
@@ -86,27 +89,46 @@ def se_forward(m, S, X, beta, ell, sf2, iK, keep=False):
     r = bq @ inp                                                 # nu^T bq_a, [E, D]
     y = np.einsum("edf,ef->ed", Psi, r)                          # Psi_a r_a
     C = S @ y.T
-    # covariance, pairs a <= b
+    # covariance, pairs a <= b: V_ab = sum_ij bq_ai bq_bj (exp(L_ij) - 1) with
+    # L_ij = log(Q_ij / (q_ai q_bj)) = c_ab + g_a(nu_i) + g_b(nu_j) + U_ai^T Pm U_bj, the form of
+    # beta_a^T Q_ab beta_b - M_a M_b without its cancellation (with a narrow S the two terms
+    # are 1e8 times V: the policy-search objective was noisy at 1e-3, session 8). Every part
+    # of L is O(S) or O(S^2) and is computed as a product, never as a difference:
+    #   Pm = (Lambda_ab^-1 + S^-1)^-1 = D^-1 A D S,        A = (I + T_ab)^-1
+    #   g_a(nu) = 1/2 U_a^T K_a U_a,  K_a = -Pm Lambda_b^-1 W_a,  W_a = (Lambda_a^-1 + S^-1)^-1
+    #   c_ab = 1/2 (logdet B_a + logdet B_b - logdet(I + T_ab))
     A = iBs[E:]                                                  # (I + D S D)^-1
-    Pm = (eye - A) / dd                                          # R^-1 S
+    Pm = (A * (dab[:, None, :] / dab[:, :, None])) @ S            # R^-1 S
+    Pm = 0.5 * (Pm + Pm.transpose(0, 2, 1))
+    W = (ell[:, :, None] * iB * iL[:, None, :]) @ S              # (Lambda_a^-1 + S^-1)^-1
     U = inp * iL2[:, None, :]                                    # Lambda_a^-1 nu, [E, N, D]
-    logk = np.log(sf2)[:, None] - 0.5 * np.einsum("end,nd->en", U, inp)
     Ua, Ub = U[ia], U[ib]
     UaP = Ua @ Pm                                                # [P, N, D]
     UbP = Ub @ Pm
-    ha = logk[ia] + 0.5 * np.einsum("pnd,pnd->pn", UaP, Ua) - 0.5 * logdets[E:, None]
-    hb = logk[ib] + 0.5 * np.einsum("pnd,pnd->pn", UbP, Ub)
-    # one GEMM for the whole exponent: [UaP, ha, 1] [Ub, 1, hb]^T (the right factor built
-    # transposed and contiguous: OpenBLAS is faster on it than on a transposed view)
+    Ka = -Pm @ (iL2[ib][:, :, None] * W[ia])
+    Kb = -Pm @ (iL2[ia][:, :, None] * W[ib])
+    ga = 0.5 * np.einsum("pnd,pnd->pn", Ua @ Ka, Ua)
+    gb = 0.5 * np.einsum("pnd,pnd->pn", Ub @ Kb, Ub) + 0.5 * (
+        logdets[ia] + logdets[ib] - logdets[E:])[:, None]
+    # one GEMM for L: [UaP, ga, 1] [Ub, 1, gb]^T (the right factor built transposed and
+    # contiguous: OpenBLAS is faster on it than on a transposed view)
     ones = np.ones((P, N, 1))
-    left = np.concatenate([UaP, ha[:, :, None], ones], axis=2)
-    right_t = np.concatenate([Ub.transpose(0, 2, 1), ones.transpose(0, 2, 1), hb[:, None, :]],
+    left = np.concatenate([UaP, ga[:, :, None], ones], axis=2)
+    right_t = np.concatenate([Ub.transpose(0, 2, 1), ones.transpose(0, 2, 1), gb[:, None, :]],
                              axis=1)
-    Q = left @ right_t
-    np.exp(Q, out=Q)                                             # [P, N, N]
+    L = left @ right_t                                           # [P, N, N]
+    # L <= 700: beyond it q_ai q_bj < exp(-1400) (Cauchy-Schwarz), Q_ij < exp(-700) either way
+    np.minimum(L, 700.0, out=L)
+    Qm1 = np.expm1(L, out=L)                                     # exp(L) - 1
     ba, bb = beta[ia], beta[ib]
+    vals = np.einsum("pn,pn->p", bq[ia], (Qm1 @ bq[ib][:, :, None])[:, :, 0])
+    if iK is None and not keep:
+        return M, (c.scatter @ vals).reshape(E, E), C, None
+    Q = Qm1                                                      # Q_ab = (exp(L) + 1) q_a q_b^T
+    Q += 1.0
+    Q *= q[ia][:, :, None]
+    Q *= q[ib][:, None, :]
     Qbb = (Q @ bb[:, :, None])[:, :, 0]                          # Q_ab beta_b, [P, N]
-    vals = np.einsum("pn,pn->p", ba, Qbb) - M[ia] * M[ib]
     if iK is not None:
         # tr(iK_a Q_aa) as one dot product per output (no copy of Q's diagonal pairs)
         vals[c.diag_pos] += sf2 - np.array([np.dot(iK[e].ravel(), Q[p].ravel())

@@ -189,8 +189,12 @@ class SparseGPModel(DynamicsModel):
 
     # ---- construction -----------------------------------------------------------------------
     def _set_sparse(self, X, Y, Xu, ell, sf2, sn2):
-        beta, W, Lm, La, n_jit = fast.sparse_state(X, Y, Xu, ell, sf2, sn2, self.method,
-                                                   self.jitter)
+        # one BLAS thread always: OpenBLAS' multi-threaded GEMMs sum in another order, and the
+        # state of a fit (run under the fit's one-thread limit) and of its archive's load
+        # must be the same bit for bit (they differed by 1e-13 on an AMD EPYC, session 9)
+        with threadpool_limits(limits=1, user_api="blas"):
+            beta, W, Lm, La, n_jit = fast.sparse_state(X, Y, Xu, ell, sf2, sn2, self.method,
+                                                       self.jitter)
         self._exact = None
         self._X, self._Y, self._Xu = X, Y, Xu
         self._ell, self._sf2, self._sn2 = ell, sf2, sn2
