@@ -86,17 +86,28 @@ def _trig_backward(terms, gEs, gEc, gCss=None, gCcc=None, gCsc=None):
     return gm, gS
 
 
-def _trig_covariances(terms):
-    A, B, Cp, Dm, Es, Ec = terms
-    Css = 0.5 * (A - B) - np.outer(Es, Es)
-    Ccc = 0.5 * (A + B) - np.outer(Ec, Ec)
-    Csc = 0.5 * (Cp + Dm) - np.outer(Es, Ec)
+def _trig_covariances(terms, S):
+    """``(Css, Ccc, Csc)`` from :func:`_trig_terms` and ``S``, in the form without
+    cancellation: with ``e_i = exp(-S_ii / 2)``,
+    ``Css_ij = Ec_i Ec_j sinh(S_ij) + Es_i Es_j (cosh(S_ij) - 1)``,
+    ``Ccc_ij = Ec_i Ec_j (cosh(S_ij) - 1) + Es_i Es_j sinh(S_ij)``,
+    ``Csc_ij = Es_i Ec_j (cosh(S_ij) - 1) - Ec_i Es_j sinh(S_ij)``
+    (``cosh - 1 = 2 sinh^2(S/2)``), equal to ``1/2 (A -+ B) - Es Es^T`` and the like, whose
+    terms are 1e8 times the result for an angle variance of 1e-8 (session 9: the model inputs
+    of a nearly certain rollout lost definiteness, a cos variance of 7e-17 came out as 0)."""
+    Es, Ec = terms[4], terms[5]
+    sh = np.sinh(S)
+    ch1 = 2.0 * np.square(np.sinh(0.5 * S))
+    ss, cc, sc = np.outer(Es, Es), np.outer(Ec, Ec), np.outer(Es, Ec)
+    Css = cc * sh + ss * ch1
+    Ccc = cc * ch1 + ss * sh
+    Csc = sc * ch1 - sc.T * sh
     return Css, Ccc, Csc
 
 
 def _trig_kernel(m, S, keep):
     terms = _trig_terms(m, S)
-    return (terms[4], terms[5], *_trig_covariances(terms)), terms
+    return (terms[4], terms[5], *_trig_covariances(terms, S)), terms
 
 
 #: For ``a ~ N(m [K], S [K, K])``: means of ``sin a``, ``cos a`` and the covariances
@@ -136,7 +147,7 @@ def angle_features_forward(m, S, A):
     SA = S[ix]
     terms = _trig_terms(mA, SA)
     Es, Ec = terms[4], terms[5]
-    Css, Ccc, Csc = _trig_covariances(terms)
+    Css, Ccc, Csc = _trig_covariances(terms, SA)
     SxA = S[:, A]                                   # Cov[x, x_A]   [D, K]
     Cx_sin = SxA * Ec[None, :]                      # Stein: E[d sin / da] = E[cos]
     Cx_cos = -SxA * Es[None, :]
@@ -244,8 +255,8 @@ def squash_forward(mu, S, C_in, u_max):
     """Numpy kernel: ``u = u_max sin(a)``, ``a ~ N(mu [U], S [U, U])``, ``C_in = Cov[x, a]``
     ``[P, U]`` -> ``(M [U], V [U, U], Cov[x, u] [P, U], cache)``."""
     terms = _trig_terms(mu, S)
-    A, B, Es = terms[0], terms[1], terms[4]
-    Css = 0.5 * (A - B) - np.outer(Es, Es)
+    Es = terms[4]
+    Css = _trig_covariances(terms, S)[0]
     M = u_max * Es
     uu = np.outer(u_max, u_max)
     V = Css * uu

@@ -433,6 +433,11 @@ def test_bad_input_raises_clear_errors(model):
 
 # ---- the DynamicsModel contract ------------------------------------------------------------
 class TestCPContract(DynamicsModelContract):
+    # the fast path and the reference sum the CP's cancelling variance (beta^T Q beta - M^2 and
+    # the model term) in different orders: 3e-10 apart on an AMD EPYC's OpenBLAS (session 9),
+    # below 1e-10 on the machines before
+    ref_rtol = 1e-8
+
     @staticmethod
     def point_cov(model, x):
         return model.predict_cov(x)             # the outputs' posterior cross-covariance

@@ -579,7 +579,8 @@ def _mean_function_variance_mp(m, S, X, beta, ell, digits=50):
     def gauss_mean(P, c):
         """E[exp(-1/2 (x - c)^T P (x - c))], x ~ N(m, S)."""
         d = mm - c
-        return mp.det(I + SS * P) ** -0.5 * mp.exp(-0.5 * (d.T * mp.inverse(mp.inverse(P) + SS) * d)[0])
+        quad = (d.T * mp.inverse(mp.inverse(P) + SS) * d)[0]
+        return mp.det(I + SS * P) ** -0.5 * mp.exp(-0.5 * quad)
 
     iL = [mp.diag([mp.mpf(1) / mp.mpf(float(v)) ** 2 for v in ell[a]]) for a in range(E)]
     M = [mp.fsum(mp.mpf(float(beta[a, i])) * gauss_mean(iL[a], Xs[i]) for i in range(N))
@@ -623,3 +624,74 @@ def test_variance_is_smooth_in_the_input_mean_at_round_off_scale():
     fit = np.vstack([np.ones_like(ts), ts, ts ** 2]).T
     resid = V - fit @ np.linalg.lstsq(fit, V, rcond=None)[0]
     assert np.max(np.abs(resid)) <= 1e-10 * np.max(np.abs(V))
+
+
+def _gp_variance_mp(m, S, X, ell, sf2, sn2, digits=50):
+    """E_x[sf2 - k(x)^T (K + sn2 I)^-1 k(x)], x ~ N(m, S), one output, at ``digits`` digits:
+    the kernel matrix and its inverse in mpmath too (the float64 iK is an approximation)."""
+    import mpmath as mp
+
+    mp.mp.dps = digits
+    D, N = X.shape[1], X.shape[0]
+    mm, SS = mp.matrix(m.tolist()), mp.matrix(S.tolist())
+    Xs = [mp.matrix(X[i].tolist()) for i in range(N)]
+    iL = mp.diag([mp.mpf(1) / mp.mpf(float(v)) ** 2 for v in ell])
+    sf2 = mp.mpf(float(sf2))
+    K = mp.matrix(N, N)
+    for i in range(N):
+        for j in range(N):
+            d = Xs[i] - Xs[j]
+            K[i, j] = sf2 * mp.exp(-0.5 * (d.T * iL * d)[0]) + (mp.mpf(float(sn2)) if i == j else 0)
+    iK = mp.inverse(K)
+    P, I = 2 * iL, mp.eye(D)
+    iP = mp.inverse(P)
+    total = mp.mpf(0)
+    for i in range(N):
+        for j in range(N):
+            c = iP * (iL * Xs[i] + iL * Xs[j])
+            kappa = (Xs[i].T * iL * Xs[i])[0] + (Xs[j].T * iL * Xs[j])[0] - (c.T * P * c)[0]
+            d = mm - c
+            Eij = (mp.det(I + SS * P) ** -0.5 * mp.exp(-0.5 * (d.T * mp.inverse(iP + SS) * d)[0])
+                   * mp.exp(-0.5 * kappa))
+            total += iK[i, j] * sf2 ** 2 * Eij
+    return float(sf2 - total)
+
+
+def test_model_variance_of_a_nearly_noiseless_gp_matches_50_digit_arithmetic():
+    """sf2 - tr(iK Q) with iK's entries at 1.7e5 (noise variance 1e-6, clustered inputs): from
+    the Cholesky roots of iK it keeps 8+ digits (4e-10 measured); from iK alone (the
+    cancelling form) 4 (7e-5)."""
+    rng = np.random.default_rng(4)
+    N, D = 12, 2
+    X = 0.3 * rng.standard_normal((N, D))
+    ell, sf2, sn2 = np.array([[0.8, 1.3]]), np.array([2.0]), 1e-6
+    K = se_kernel(X, X, ell[0], sf2[0]) + sn2 * np.eye(N)
+    L = np.linalg.cholesky(K)
+    iL = np.linalg.inv(L)
+    iK = np.linalg.inv(K)[None]
+    assert np.abs(iK).max() > 1e5
+    m, S = X[3] + 0.01, 1e-4 * np.array([[1.0, 0.3], [0.3, 0.5]])
+    beta = np.zeros((1, N))                           # the model-variance term alone
+    exact = _gp_variance_mp(m, S, X, ell[0], sf2[0], sn2)
+    with_roots = se_moments(m, S, X, beta, ell, sf2, iK, roots=(iL[None], None))[1][0, 0]
+    plain = se_moments(m, S, X, beta, ell, sf2, iK)[1][0, 0]
+    assert abs(with_roots - exact) <= 1e-8 * abs(exact), (with_roots, exact)
+    assert abs(with_roots - exact) < 0.01 * abs(plain - exact)
+
+
+def test_gp_and_sparse_gp_pass_roots_that_reproduce_their_iK():
+    """The models' roots are consistent with the iK (or W) they pass beside them."""
+    from pilco_agent.models import SparseGPModel
+
+    rng = np.random.default_rng(5)
+    X = rng.standard_normal((60, 2))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1])]) + 0.01 * rng.standard_normal((60, 2))
+    gp = GPModel(n_restarts=0, max_iter=30).fit(X, Y)
+    plus, minus = gp._roots
+    assert minus is None
+    np.testing.assert_allclose(np.transpose(plus, (0, 2, 1)) @ plus, gp._iK,
+                               atol=1e-9 * np.abs(gp._iK).max())
+    sp = SparseGPModel(n_inducing=20, n_restarts=0, max_iter=20, max_iter_sparse=5).fit(X, Y)
+    plus, minus = sp._roots
+    W = np.transpose(plus, (0, 2, 1)) @ plus - np.transpose(minus, (0, 2, 1)) @ minus
+    np.testing.assert_allclose(W, sp._W, atol=1e-9 * np.abs(sp._W).max())

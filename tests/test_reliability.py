@@ -234,8 +234,10 @@ def test_state_check_has_no_margin_and_the_noise_floor_keeps_states_above_it():
 
 
 class FlakyGP(GPModel):
-    """A GP whose moments are NaN during the second and third objective evaluation of every
-    policy search (counted per fit), i.e. at L-BFGS trial points."""
+    """A GP whose moments are NaN during the third and fourth objective evaluation of the
+    first policy search after a fit (its traced calls, counted per fit), i.e. at L-BFGS trial
+    points; untraced calls (the iteration's own rollout) are never NaN, however many
+    evaluations the search made."""
 
     horizon = 8
 
@@ -244,14 +246,18 @@ class FlakyGP(GPModel):
         return super().fit(X, Y, rng=rng)
 
     def predict_moments(self, m, S):
-        self.calls += 1
+        from pilco_agent.autodiff import is_traced
+
         M, V, C = super().predict_moments(m, S)
-        if 2 * self.horizon < self.calls <= 4 * self.horizon:
-            M = M * np.nan
+        if is_traced(m, S):
+            self.calls += 1
+            if 2 * self.horizon < self.calls <= 4 * self.horizon:
+                M = M * np.nan
         return M, V, C
 
 
-def test_nan_objective_is_backed_off_and_learning_goes_on():
+def test_nan_objective_is_backed_off_and_learning_goes_on(monkeypatch):
+    monkeypatch.setenv("PILCO_N_JOBS", "1")        # FlakyGP counts calls in this process
     a = PilcoAgent("linear", make_env(), seed=3, dynamics=FlakyGP(n_restarts=0, max_iter=30),
                    horizon=FlakyGP.horizon, opt_max_iter=6)
     a.learn(n_iterations=2)

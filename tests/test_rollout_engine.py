@@ -349,7 +349,10 @@ def test_noise_floor_is_the_same_in_engine_and_reference(monkeypatch):
     bare = rollout(model, policy, cost, m0, S0, 1, layout)
     bare_ref = rollout_reference(model, policy, cost, m0, S0, 1, layout)
     np.testing.assert_allclose(traj.covs[1] - bare.covs[1], np.diag(floor), rtol=1e-9, atol=1e-18)
-    np.testing.assert_allclose(bare.covs[1], bare_ref.covs[1], rtol=1e-10, atol=1e-18)
+    # atol: round-off relative to the covariance's scale; the reference's variances are the
+    # cancelling forms (beta^T Q beta - M^2, 1/2 (A - B) - Es Es^T), 2.6e-17 off here
+    np.testing.assert_allclose(bare.covs[1], bare_ref.covs[1], rtol=1e-10,
+                               atol=1e-14 * np.abs(bare.covs[1]).max())
 
 
 def test_noise_floor_refuses_a_broken_noise_variance():

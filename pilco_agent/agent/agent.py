@@ -57,6 +57,7 @@ from pilco_agent.agent.state import (
     SETTING_DEFAULTS,
     StateError,
     check_setting,
+    fill_dependent_settings,
     validate_state,
 )
 from pilco_agent.agent.stopping import (
@@ -697,8 +698,7 @@ class PilcoAgent:
                     tensorboard_log=meta["tensorboard_log"])
         agent.settings = {k: check_setting(k, meta["settings"].get(k, LATER_SETTINGS.get(k)))
                           for k in SETTING_DEFAULTS}
-        if agent.settings["opt_max_iter_solved"] is None:      # written before it existed
-            agent.settings["opt_max_iter_solved"] = agent.settings["opt_max_iter"]
+        fill_dependent_settings(agent.settings)      # None: written before it existed
         agent.dynamics_spec, agent.dynamics_kwargs = dyn_spec, dict(dyn["kwargs"])
         agent.seed_entropy = int(meta["seed_entropy"])
         agent.rng.bit_generator.state = meta["rng_state"]

@@ -25,7 +25,12 @@ import gymnasium as gym
 import numpy as np
 
 from pilco_agent import registry
-from pilco_agent.agent.state import SETTING_DEFAULTS, StateError, check_setting
+from pilco_agent.agent.state import (
+    SETTING_DEFAULTS,
+    StateError,
+    check_setting,
+    fill_dependent_settings,
+)
 from pilco_agent.costs import Cost
 from pilco_agent.models.base import DynamicsModel
 from pilco_agent.policies import Policy
@@ -173,7 +178,7 @@ def resolve_settings(explicit: dict, defaults: dict, task: TaskSpec | None,
         notes = () if warning is None else (warning,)
         settings["horizon"] = check_setting("horizon", steps)
     settings.setdefault("max_horizon", int(math.ceil(1.5 * settings["horizon"])))
-    settings.setdefault("opt_max_iter_solved", settings["opt_max_iter"])
+    fill_dependent_settings(settings)
     if settings["max_horizon"] < settings["horizon"]:
         raise ValueError(f"max_horizon ({settings['max_horizon']}) must be at least the "
                          f"horizon ({settings['horizon']})")

@@ -63,6 +63,14 @@ def _int(name: str, v, lo: int) -> int:
     return int(v)
 
 
+def fill_dependent_settings(settings: dict) -> dict:
+    """Fill, in place, the settings whose default is another setting's value (missing or
+    ``None``): ``opt_max_iter_solved`` takes ``opt_max_iter``. Returns ``settings``."""
+    if settings.get("opt_max_iter_solved") is None:
+        settings["opt_max_iter_solved"] = settings["opt_max_iter"]
+    return settings
+
+
 def check_setting(name: str, value) -> Any:
     """``value`` of setting ``name`` normalised (ints, floats, words), or ``ValueError`` /
     ``TypeError`` naming the setting."""

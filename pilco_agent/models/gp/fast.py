@@ -59,8 +59,9 @@ def _by_output(T, Xp):
     return (T @ Xp.reshape(P, -1)).reshape((T.shape[0],) + Xp.shape[1:])
 
 
-def se_forward(m, S, X, beta, ell, sf2, iK, keep=False):
-    """Numpy forward pass; returns ``(M, V, C, cache)`` (``cache`` only with ``keep``)."""
+def se_forward(m, S, X, beta, ell, sf2, iK, keep=False, roots=None):
+    """Numpy forward pass; returns ``(M, V, C, cache)`` (``cache`` only with ``keep``).
+    ``roots``: see :func:`se_moments`."""
     E, D = ell.shape
     N = X.shape[0]
     c = _pair_constants(E, D)
@@ -122,20 +123,31 @@ def se_forward(m, S, X, beta, ell, sf2, iK, keep=False):
     Qm1 = np.expm1(L, out=L)                                     # exp(L) - 1
     ba, bb = beta[ia], beta[ib]
     vals = np.einsum("pn,pn->p", bq[ia], (Qm1 @ bq[ib][:, :, None])[:, :, 0])
-    if iK is None and not keep:
+    if iK is not None:
+        # the model variance alpha^2 - tr(iK_a Q_aa), Q_aa = q q^T o exp(L), split as
+        # alpha^2 - q^T iK q - sum(iK o q q^T o (exp(L) - 1)): the first part (the cancelling
+        # one: iK's entries reach 1e6) from the roots of iK when given, the second part is
+        # O(S) small. Directly, tr(iK Q) carried 1e-6 relative noise into the state covariance
+        # of a pendulum rollout, its largest round-off after the policy's (session 9).
+        for e, p in enumerate(c.diag_pos):
+            qe = q[e]
+            if roots is not None:
+                plus, minus = roots
+                qiKq = np.sum(np.square(plus[e] @ qe))
+                if minus is not None:
+                    qiKq -= np.sum(np.square(minus[e] @ qe))
+            else:
+                qiKq = qe @ (iK[e] @ qe)
+            rest = qe @ ((iK[e] * Qm1[p]) @ qe)
+            vals[p] += sf2[e] - qiKq - rest
+    if not keep:
         return M, (c.scatter @ vals).reshape(E, E), C, None
     Q = Qm1                                                      # Q_ab = (exp(L) + 1) q_a q_b^T
     Q += 1.0
     Q *= q[ia][:, :, None]
     Q *= q[ib][:, None, :]
     Qbb = (Q @ bb[:, :, None])[:, :, 0]                          # Q_ab beta_b, [P, N]
-    if iK is not None:
-        # tr(iK_a Q_aa) as one dot product per output (no copy of Q's diagonal pairs)
-        vals[c.diag_pos] += sf2 - np.array([np.dot(iK[e].ravel(), Q[p].ravel())
-                                            for e, p in enumerate(c.diag_pos)])
     V = (c.scatter @ vals).reshape(E, E)
-    if not keep:
-        return M, V, C, None
     cache = {"S": S, "inp": inp, "iL": iL, "iL2": iL2, "Psi": Psi, "inpPsi": inpPsi, "q": q,
              "bq": bq, "r": r, "y": y, "dab": dab, "dd": dd, "A": A, "Pm": Pm, "U": U,
              "Ua": Ua, "Ub": Ub, "UaP": UaP, "UbP": UbP, "Q": Q, "ba": ba, "bb": bb,
@@ -239,16 +251,16 @@ def se_backward(c, gM, gV, gC, m, S, X, beta, ell, sf2, iK, want_iK=True, want_b
     return mbar, Sbar, inpbar, betabar, ellbar, sf2bar, iKbar
 
 
-def _se_kernel(m, S, X, beta, ell, sf2, iK, keep):
-    M, V, C, cache = se_forward(m, S, X, beta, ell, sf2, iK, keep=keep)
+def _se_kernel(m, S, X, beta, ell, sf2, iK, roots, keep):
+    M, V, C, cache = se_forward(m, S, X, beta, ell, sf2, iK, keep=keep, roots=roots)
     return (M, V, C), cache
 
 
 def _se_reverse(cache, args, argnums, g):
-    return se_backward(cache, *g, *args, want_iK=6 in argnums, want_beta=3 in argnums)
+    return se_backward(cache, *g, *args[:7], want_iK=6 in argnums, want_beta=3 in argnums)
 
 
-def _se_shapes(m, S, X, beta, ell, sf2, iK):
+def _se_shapes(m, S, X, beta, ell, sf2, iK, roots):
     E, D = np.shape(ell)
     return (E,), (E, E), (D, E)
 
@@ -256,7 +268,7 @@ def _se_shapes(m, S, X, beta, ell, sf2, iK):
 _se_moments = fused_primitive(_se_kernel, _se_reverse, _se_shapes)
 
 
-def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None):
+def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None, roots=None):
     """Moments of ``f(x) = [sum_i beta[a, i] k_a(X_i, x)]_a`` (+ GP posterior uncertainty),
     ``x ~ N(m, S)``.
 
@@ -270,7 +282,10 @@ def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None):
     With ``iK=None``: moments of the deterministic mean function only (no model-variance term),
     as used by the RBF policy. With ``iK``: exact GP predictive moments (thesis eqs. 2.16-2.32,
     PILCO ``gp0``) of the latent ``f`` (no observation noise): ``V_aa`` gains
-    ``alpha_a^2 - tr(iK_a Q_aa)``.
+    ``alpha_a^2 - tr(iK_a Q_aa)``. ``roots = (F_plus [E, N, N], F_minus [E, N, N] or None)``
+    with ``iK_a = F_plus_a^T F_plus_a - F_minus_a^T F_minus_a`` (e.g. ``L^-1`` of the
+    Cholesky factor; not differentiated): the part of that term that cancels is computed from
+    them (round-off relative to ``alpha^2``, not to ``iK``'s entries).
 
     An ``autograd`` primitive with an analytic VJP for every argument (``iK`` included); ``S`` is
     symmetrised first, so its gradient is symmetric. Untraced calls run the plain numpy forward.
@@ -279,20 +294,20 @@ def se_moments(m, S, X, beta, lengthscales, signal_variance, iK=None):
     args = (m, S, X, beta, lengthscales, signal_variance, iK)
     if not is_traced(*args):
         args = tuple(None if a is None else np.asarray(a, float) for a in args)
-    return _se_moments(*args)
+    return _se_moments(*args, roots)
 
 
 se_moments.fused = _se_moments          # the primitive itself (tests look at its cache slot)
 
 
-def se_moment_kernels(X, beta, ell, sf2, iK):
+def se_moment_kernels(X, beta, ell, sf2, iK, roots=None):
     """The rollout engine's numpy kernels of ``(m, S) -> se_moments(m, S, X, beta, ell, sf2,
     iK)`` with the other arguments fixed (a fitted model's arrays): ``(forward, backward)``,
     ``forward(m [D], S [D, D], keep) -> (M [E], V [E, E], C [D, E], cache)`` and
     ``backward(cache, gM, gV, gC) -> [gm, gS]``, the same :func:`se_forward`/:func:`se_backward`
     the primitive runs, without an autograd trace per call and without input checks."""
     def forward(m, S, keep):
-        M, V, C, cache = se_forward(m, S, X, beta, ell, sf2, iK, keep=keep)
+        M, V, C, cache = se_forward(m, S, X, beta, ell, sf2, iK, keep=keep, roots=roots)
         return M, V, C, (cache, m, S)
 
     def backward(cache, gM, gV, gC):

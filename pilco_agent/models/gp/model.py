@@ -225,23 +225,30 @@ class GPModel(DynamicsModel):
 
     # ---- construction -----------------------------------------------------------------------
     def _set_state(self, X, Y, ell, sf2, sn2):
-        """Store hyper-parameters and precompute the factorisations; returns jitter escalations."""
+        """Store hyper-parameters and precompute the factorisations; returns jitter escalations.
+        On one BLAS thread up to 2,000 points, whoever calls (a fit, a load), so that a fit and
+        its archive's load agree bit for bit (multi-threaded OpenBLAS sums in another order)."""
         N = X.shape[0]
         E = Y.shape[1]
         Ls = np.empty((E, N, N))
         iK = np.empty((E, N, N))
+        iL = np.empty((E, N, N))                                  # L^-1: iK = iL^T iL
         beta = np.empty((E, N))
         jitter = 0
-        for a in range(E):                                       # E factorisations, once per fit
-            K = se_kernel(X, X, ell[a], sf2[a]) + sn2[a] * np.eye(N)
-            L, _, n = robust_cholesky(K, what=f"GP kernel matrix of output {a}")
-            jitter += n
-            Ls[a] = L
-            iK[a] = scipy.linalg.cho_solve((L, True), np.eye(N), check_finite=False)
-            beta[a] = scipy.linalg.cho_solve((L, True), Y[:, a], check_finite=False)
+        with threadpool_limits(limits=1 if N <= 2000 else None, user_api="blas"):
+            for a in range(E):                                   # E factorisations, once per fit
+                K = se_kernel(X, X, ell[a], sf2[a]) + sn2[a] * np.eye(N)
+                L, _, n = robust_cholesky(K, what=f"GP kernel matrix of output {a}")
+                jitter += n
+                Ls[a] = L
+                iL[a] = scipy.linalg.solve_triangular(L, np.eye(N), lower=True,
+                                                      check_finite=False)
+                iK[a] = scipy.linalg.cho_solve((L, True), np.eye(N), check_finite=False)
+                beta[a] = scipy.linalg.cho_solve((L, True), Y[:, a], check_finite=False)
         self._X, self._Y = X, Y
         self._ell, self._sf2, self._sn2 = ell, sf2, sn2
         self._L, self._iK, self._beta = Ls, iK, beta
+        self._roots = (iL, None)                                 # se_moments' roots of iK
         return jitter
 
     @classmethod
@@ -317,8 +324,7 @@ class GPModel(DynamicsModel):
                 nlml.append(float(nlml_and_grad(theta, X, ys[a], D2raw, floor)[0]))
             objective.append(fval)
             messages.append(f"output {a}: {best['message']}")
-        with threadpool_limits(limits=blas_limit, user_api="blas"):
-            jitter = self._set_state(X.copy(), Y.copy(), ell, sf2, sn2)
+        jitter = self._set_state(X.copy(), Y.copy(), ell, sf2, sn2)
         self.fit_info = {"nlml": nlml, "objective": objective, "objective_per_run": per_run,
                          "restarts": self.n_restarts, "jitter_escalations": int(jitter),
                          "jitter_escalations_during_fit": int(jitter_fit),
@@ -368,13 +374,15 @@ class GPModel(DynamicsModel):
         """
         self._require_fitted()
         m, S = validation.check_mean_cov(m, S, dim=self._X.shape[1], name="input")
-        return se_moments(m, S, self._X, self._beta, self._ell, self._sf2, self._iK)
+        return se_moments(m, S, self._X, self._beta, self._ell, self._sf2, self._iK,
+                          roots=self._roots)
 
     def moment_kernel(self):
         """:meth:`predict_moments` as the rollout engine's numpy kernels
         (:func:`~pilco_agent.models.gp.fast.se_moment_kernels` on the fitted arrays)."""
         self._require_fitted()
-        return se_moment_kernels(self._X, self._beta, self._ell, self._sf2, self._iK)
+        return se_moment_kernels(self._X, self._beta, self._ell, self._sf2, self._iK,
+                                 roots=self._roots)
 
     def predict_moments_reference(self, m, S):
         """:meth:`predict_moments` through :func:`~pilco_agent.models.gp.maths.se_moments_reference`

@@ -66,30 +66,34 @@ def factorise(X, y, Xu, ell, sf2, sn2, method, jitter):
 
 
 def predictive_matrices(Lm, La):
-    """``W = Kmm^-1 - Sigma^-1 = Lm^-T (I - A^-1) Lm^-1 [M, M]`` (symmetrised)."""
+    """``W = Kmm^-1 - Sigma^-1 = Lm^-T (I - A^-1) Lm^-1 [M, M]`` (symmetrised) and its roots
+    ``(Lm^-1, La^-1 Lm^-1)``: ``W = F_plus^T F_plus - F_minus^T F_minus``."""
     M = Lm.shape[0]
     iLm = _tri(Lm, np.eye(M))
     iLa_iLm = _tri(La, iLm)
     W = iLm.T @ iLm - iLa_iLm.T @ iLa_iLm
-    return 0.5 * (W + W.T)
+    return 0.5 * (W + W.T), iLm, iLa_iLm
 
 
 def sparse_state(X, Y, Xu, ell, sf2, sn2, method, jitter):
     """Prediction state for all outputs: ``(beta [E, M], W [E, M, M], Lm [E, M, M],
-    La [E, M, M], n_jitter)``. ``ell [E, D]``, ``sf2, sn2 [E]``."""
+    La [E, M, M], n_jitter, roots)``, ``roots = (F_plus, F_minus)`` (``[E, M, M]`` each) of
+    ``W`` (:func:`predictive_matrices`). ``ell [E, D]``, ``sf2, sn2 [E]``."""
     E = Y.shape[1]
     M = Xu.shape[0]
     beta = np.empty((E, M))
     W = np.empty((E, M, M))
     Lm = np.empty((E, M, M))
     La = np.empty((E, M, M))
+    plus = np.empty((E, M, M))
+    minus = np.empty((E, M, M))
     n_jitter = 0
     for a in range(E):                                  # E factorisations, once per fit
         f = factorise(X, Y[:, a], Xu, ell[a], sf2[a], sn2[a], method, jitter)
         beta[a], Lm[a], La[a] = f["beta"], f["Lm"], f["La"]
-        W[a] = predictive_matrices(f["Lm"], f["La"])
+        W[a], plus[a], minus[a] = predictive_matrices(f["Lm"], f["La"])
         n_jitter += f["n_jitter"]
-    return beta, W, Lm, La, n_jitter
+    return beta, W, Lm, La, n_jitter, (plus, minus)
 
 
 def predict_point(Xs, Xu, beta, Lm, La, ell, sf2):

@@ -193,12 +193,13 @@ class SparseGPModel(DynamicsModel):
         # state of a fit (run under the fit's one-thread limit) and of its archive's load
         # must be the same bit for bit (they differed by 1e-13 on an AMD EPYC, session 9)
         with threadpool_limits(limits=1, user_api="blas"):
-            beta, W, Lm, La, n_jit = fast.sparse_state(X, Y, Xu, ell, sf2, sn2, self.method,
-                                                       self.jitter)
+            beta, W, Lm, La, n_jit, roots = fast.sparse_state(X, Y, Xu, ell, sf2, sn2,
+                                                              self.method, self.jitter)
         self._exact = None
         self._X, self._Y, self._Xu = X, Y, Xu
         self._ell, self._sf2, self._sn2 = ell, sf2, sn2
         self._beta, self._W, self._Lm, self._La = beta, W, Lm, La
+        self._roots = roots
         return n_jit
 
     @classmethod
@@ -346,7 +347,8 @@ class SparseGPModel(DynamicsModel):
         if self._exact is not None:
             return self._exact.predict_moments(m, S)
         m, S = validation.check_mean_cov(m, S, dim=self._X.shape[1], name="input")
-        return se_moments(m, S, self._Xu, self._beta, self._ell, self._sf2, self._W)
+        return se_moments(m, S, self._Xu, self._beta, self._ell, self._sf2, self._W,
+                          roots=self._roots)
 
     def moment_kernel(self):
         """:meth:`predict_moments` as the rollout engine's numpy kernels: the exact GP's while
@@ -355,7 +357,8 @@ class SparseGPModel(DynamicsModel):
         self._require_fitted()
         if self._exact is not None:
             return self._exact.moment_kernel()
-        return se_moment_kernels(self._Xu, self._beta, self._ell, self._sf2, self._W)
+        return se_moment_kernels(self._Xu, self._beta, self._ell, self._sf2, self._W,
+                                 roots=self._roots)
 
     def predict_moments_reference(self, m, S):
         """:meth:`predict_moments` by the plain ``autograd.numpy`` statements (sparse:
