@@ -8,6 +8,8 @@
 * a Dask worker killed during a sweep: the run is retried, every record once in the JSON lines;
 * two sweeps on the same results file: the second is refused naming the first's pid; a stale
   lock (dead pid) is taken over.
+* a worker process SIGKILLed during a parallel GP fit or policy search: the tasks are run
+  again in the caller, and the fit and the search equal the serial ones bit for bit.
 
 Archive format versions (an older one upgraded, an unknown old one and a newer one refused
 naming the version) are tested in ``tests/test_archive_fuzz.py``
@@ -273,3 +275,83 @@ def test_two_concurrent_sweeps_one_runs_one_is_refused(tmp_path, monkeypatch):
     assert "exc" not in err
     lines = [json.loads(x) for x in path.read_text().splitlines()]
     assert len(lines) == 1 and lines[0]["seed"] == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# a worker process killed during a parallel GP fit or policy search
+# ---------------------------------------------------------------------------------------------
+def _call_or_die(marker, parent_pid, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``; in a worker process (not ``parent_pid``) that wins the removal
+    of ``marker``, SIGKILL itself first (once per marker: the way a worker dies of the OOM
+    killer or a stray ``kill``)."""
+    if os.getpid() != parent_pid:
+        try:
+            os.remove(marker)
+        except FileNotFoundError:
+            pass
+        else:
+            os.kill(os.getpid(), signal.SIGKILL)
+    return fn(*args, **kwargs)
+
+
+def _square(x):
+    return x * x
+
+
+def test_map_tasks_runs_the_tasks_here_when_a_worker_dies(tmp_path, caplog):
+    from pilco_agent.rollout.search import map_tasks
+
+    marker = tmp_path / "kill-one-worker"
+    marker.touch()
+    tasks = [(str(marker), os.getpid(), _square, i) for i in range(6)]
+    with caplog.at_level("WARNING", logger="pilco_agent"):
+        out = map_tasks(_call_or_die, tasks, 2)
+    assert out == [i * i for i in range(6)]
+    assert not marker.exists()                                  # a worker did die
+    assert any("worker process died" in r.getMessage() for r in caplog.records)
+
+
+def test_a_worker_killed_during_a_gp_fit_and_a_search_changes_nothing(tmp_path, monkeypatch):
+    """GPModel.fit (from parallel_fit_min_points on) and optimize_policy run their tasks through
+    map_tasks: with a worker SIGKILLed in each, the fit and the search equal the serial ones."""
+    from pilco_agent.models.gp import GPModel
+    from pilco_agent.policies import RBFPolicy
+    from pilco_agent.rollout import StateLayout, optimize_policy
+    from pilco_agent.rollout import search as search_mod
+
+    rng = np.random.default_rng(0)
+    N = GPModel.parallel_fit_min_points + 10
+    X = np.column_stack([rng.normal(size=N), np.sin(rng.uniform(-3, 3, N)),
+                         np.cos(rng.uniform(-3, 3, N)), rng.uniform(-2, 2, N)])
+    Y = np.column_stack([0.1 * X[:, 3] - 0.05 * X[:, 1], 0.1 * X[:, 0]])
+    Y = Y + 0.01 * rng.normal(size=Y.shape)
+    real = search_mod.map_tasks
+    kills = []
+
+    def dying_map(fn, tasks, workers, **kwargs):
+        marker = tmp_path / f"kill-{len(kills)}"
+        marker.touch()
+        kills.append(marker)
+        return real(_call_or_die, [(str(marker), os.getpid(), fn, *t) for t in tasks], workers,
+                    **kwargs)
+
+    def fit_and_search(jobs, map_fn):
+        monkeypatch.setenv("PILCO_N_JOBS", jobs)
+        monkeypatch.setattr(search_mod, "map_tasks", map_fn)
+        model = GPModel(n_restarts=1, max_iter=20).fit(X, Y, rng=np.random.default_rng(3))
+        policy = RBFPolicy(3, 1, 2.5, n_basis=5)
+        policy.initialize(np.random.default_rng(4), m=np.zeros(3), S=np.eye(3))
+        from pilco_agent.costs import SaturatingCost
+        cost = SaturatingCost(target=[0.0, np.pi], width=0.5, angle_dims=[1])
+        res = optimize_policy(model, policy, cost, np.zeros(2), 0.01 * np.eye(2), 6,
+                              StateLayout.default(2, 1, [1]), max_iter=4, n_restarts=1,
+                              rng=np.random.default_rng(5))
+        return model, res
+
+    serial_model, serial_res = fit_and_search("1", real)
+    model, res = fit_and_search("2", dying_map)
+    assert len(kills) == 2 and not any(m.exists() for m in kills)   # a worker died in each
+    for name in ("lengthscales", "signal_variance", "noise_variance"):
+        np.testing.assert_array_equal(getattr(model, name), getattr(serial_model, name))
+    np.testing.assert_array_equal(res.params, serial_res.params)
+    assert res.value == serial_res.value

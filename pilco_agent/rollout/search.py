@@ -125,6 +125,25 @@ def resolve_n_jobs(n_jobs: int | str | None = None, n_tasks: int | None = None) 
     return max(1, n if n_tasks is None else min(n, int(n_tasks)))
 
 
+def map_tasks(fn, tasks, workers: int, **kwargs) -> list:
+    """``[fn(*task, **kwargs) for task in tasks]``, in ``workers`` loky processes if
+    ``workers > 1``. The tasks must be pure (their results do not depend on where they run):
+    if a worker process dies (killed, out of memory), every task is run again here, serially,
+    with a warning, and the result is the same."""
+    if workers <= 1:
+        return [fn(*task, **kwargs) for task in tasks]
+    from joblib import Parallel, delayed
+    from joblib.externals.loky.process_executor import TerminatedWorkerError
+
+    try:
+        return Parallel(n_jobs=workers, backend="loky")(
+            delayed(fn)(*task, **kwargs) for task in tasks)
+    except TerminatedWorkerError as err:
+        logger.warning("a worker process died (%s); running the %d tasks again in this process",
+                       str(err).splitlines()[0], len(tasks))
+        return [fn(*task, **kwargs) for task in tasks]
+
+
 @dataclass
 class PolicyOptimizationResult:
     """Outcome of :func:`optimize_policy` (values, never references to mutable state)."""
@@ -285,12 +304,7 @@ def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayo
                   ftol=DEFAULT_FTOL if ftol is None else ftol,
                   gtol=DEFAULT_GTOL if gtol is None else gtol)
     args = (model, policy, cost, m0, S0, horizon, layout)
-    if workers == 1:
-        runs = [search_from(x0, *args, **kwargs) for x0 in starts]
-    else:
-        from joblib import Parallel, delayed
-        runs = Parallel(n_jobs=workers, backend="loky")(
-            delayed(search_from)(x0, *args, **kwargs) for x0 in starts)
+    runs = map_tasks(search_from, [(x0, *args) for x0 in starts], workers, **kwargs)
     best = min(range(len(runs)), key=lambda i: (runs[i].best_f, i))
     for i, r in enumerate(runs):
         logger.debug("policy search %d: %.4f -> %.4f after %d iterations (%s)", i, r.initial_f,

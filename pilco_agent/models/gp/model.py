@@ -295,13 +295,9 @@ class GPModel(DynamicsModel):
         workers = self._fit_workers(N, len(tasks))
         # contiguous columns on both paths (a worker receives contiguous copies)
         ys = [np.ascontiguousarray(Y[:, a]) for a in range(E)]
-        if workers == 1:
-            runs = [_fit_run(X, ys[a], log_std_x, start, settings) for a, _, start in tasks]
-        else:
-            from joblib import Parallel, delayed
-            runs = Parallel(n_jobs=workers, backend="loky")(
-                delayed(_fit_run)(X, ys[a], log_std_x, start, settings)
-                for a, _, start in tasks)
+        from pilco_agent.rollout.search import map_tasks
+        runs = map_tasks(_fit_run, [(X, ys[a], log_std_x, start, settings)
+                                    for a, _, start in tasks], workers)
         ell, sf2, sn2 = np.empty((E, D)), np.empty(E), np.empty(E)
         nlml, objective, per_run, messages = [], [], [], []
         blas_limit = 1 if N <= 2000 else None
