@@ -695,3 +695,22 @@ def test_gp_and_sparse_gp_pass_roots_that_reproduce_their_iK():
     plus, minus = sp._roots
     W = np.transpose(plus, (0, 2, 1)) @ plus - np.transpose(minus, (0, 2, 1)) @ minus
     np.testing.assert_allclose(W, sp._W, atol=1e-9 * np.abs(sp._W).max())
+
+
+def test_far_away_inputs_under_a_wide_input_distribution_stay_finite():
+    """Centres 80 length-scales away under S = 0.7 ell^2: log(Q_ij / (q_i q_j)) exceeds 700
+    there (exp would overflow while q_i q_j underflows to 0); the clip keeps the moments
+    finite and equal to the reference (those centres contribute nothing)."""
+    rng = np.random.default_rng(6)
+    X = np.vstack([0.5 * rng.standard_normal((6, 2)), [[80.0, 0.0], [0.0, -80.0], [60.0, 60.0]]])
+    ell, sf2 = np.ones((2, 2)), np.array([1.0, 2.0])
+    beta = rng.standard_normal((2, X.shape[0]))
+    K = [se_kernel(X, X, ell[a], sf2[a]) + 0.01 * np.eye(X.shape[0]) for a in range(2)]
+    iK = np.stack([np.linalg.inv(k) for k in K])
+    m, S = np.zeros(2), 0.7 * np.eye(2)
+    with np.errstate(over="raise", invalid="raise"):
+        fast = se_moments(m, S, X, beta, ell, sf2, iK)
+    ref = se_moments_reference(m, S, X, beta, ell, sf2, iK)
+    for a, b in zip(fast, ref, strict=True):
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)

@@ -119,7 +119,8 @@ def se_forward(m, S, X, beta, ell, sf2, iK, keep=False, roots=None):
                              axis=1)
     L = left @ right_t                                           # [P, N, N]
     # L <= 700: beyond it q_ai q_bj < exp(-1400) (Cauchy-Schwarz), Q_ij < exp(-700) either way
-    np.minimum(L, 700.0, out=L)
+    if L.max() > 700.0:                                          # a read, cheaper than a clip
+        np.minimum(L, 700.0, out=L)
     Qm1 = np.expm1(L, out=L)                                     # exp(L) - 1
     ba, bb = beta[ia], beta[ib]
     vals = np.einsum("pn,pn->p", bq[ia], (Qm1 @ bq[ib][:, :, None])[:, :, 0])
@@ -128,7 +129,7 @@ def se_forward(m, S, X, beta, ell, sf2, iK, keep=False, roots=None):
         # alpha^2 - q^T iK q - sum(iK o q q^T o (exp(L) - 1)): the first part (the cancelling
         # one: iK's entries reach 1e6) from the roots of iK when given, the second part is
         # O(S) small. Directly, tr(iK Q) carried 1e-6 relative noise into the state covariance
-        # of a pendulum rollout, its largest round-off after the policy's (session 9).
+        # of a pendulum rollout, the largest round-off left there (session 9).
         for e, p in enumerate(c.diag_pos):
             qe = q[e]
             if roots is not None:
