@@ -98,7 +98,8 @@ def main():
     from pilco_agent.moments import angle_features_forward
     pi = np.array(ag.layout.policy_inputs)
     angles = [int(i) for i in ag.layout.angle_dims]
-    print("policy variance: step, V, |beta|^T Q |beta|, expected relative round-off of V")
+    print("policy variance: step, V, |beta|^T Q |beta|, relative round-off to expect in V "
+          "from its cancelling form beta^T Q beta - M^2 (the form before session 9)")
     for k in (0, 10, 20, 30, 40):
         m, S = ag.start_distribution() if k == 0 else (tr.means[k - 1], tr.covs[k - 1])
         mz, Sz, _, _ = angle_features_forward(np.asarray(m), np.asarray(S), angles)
