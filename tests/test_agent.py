@@ -54,6 +54,13 @@ def test_learning_run_behaviour(trained):
         assert r["predicted_trial_return"] <= r["predicted_return"] + 1e-12
         assert set(r) >= {"predicted_return", "trial_return", "seconds_fit", "seconds_policy",
                           "seconds_trial", "opt_iterations", "success", "model_seconds"}
+        # before a success a fresh restart runs beside the warm start; the kept search is
+        # the one with the lower value (the fresh restart's final value bounds it)
+        if not r["success"] or r["iteration"] == 1:
+            assert r["opt_best_search"] in (0, 1)
+        if r["opt_fresh_best"] is not None:
+            assert r["opt_value"] <= r["opt_fresh_best"] + 1e-12
+    assert any(r["opt_fresh_best"] is not None for r in a.history)
     traj = a.last_trajectory
     assert traj.means.shape == (a.history[-1]["horizon"] + 1, 2)
 

@@ -80,6 +80,7 @@ def test_best_search_is_kept_and_set_on_the_policy():
     assert [s.final_f for s in singles] == res.restart_values
     i = int(np.argmin([s.best_f for s in singles]))
     np.testing.assert_array_equal(singles[i].best_x, res.params)
+    assert res.best_search == i
 
 
 def test_deterministic_given_the_generator_and_the_starts_depend_on_it():

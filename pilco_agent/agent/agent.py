@@ -601,6 +601,9 @@ class PilcoAgent:
             "opt_iterations": res.n_iterations, "opt_evaluations": res.n_evaluations,
             "opt_success": res.success, "opt_message": res.message,
             "opt_nan_backoffs": res.n_nan_backoffs, "opt_flat_iterations": res.n_flat_iterations,
+            # which search won (0: the warm start) and the best fresh restart's final value
+            "opt_best_search": res.best_search,
+            "opt_fresh_best": min(res.restart_values[1:]) if len(res.restart_values) > 1 else None,
             "seconds_fit": t1 - t0, "seconds_policy": t2 - t1, "seconds_trial": t3 - t2,
             "done": bool(done),
         }

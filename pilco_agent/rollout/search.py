@@ -160,6 +160,8 @@ class PolicyOptimizationResult:
     seconds: float
     n_jobs: int = 1
     n_flat_iterations: int = 0
+    #: the search whose point was kept: 0 the warm start, k the k-th fresh restart (-1: none)
+    best_search: int = -1
 
 
 @dataclass
@@ -320,10 +322,10 @@ def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayo
         return PolicyOptimizationResult(starts[0], float("nan"), initial_value, n_iter, n_eval,
                                         False, "the objective was never finite; policy "
                                         "unchanged", restart_values, n_nan,
-                                        time.perf_counter() - t0, workers, n_flat)
+                                        time.perf_counter() - t0, workers, n_flat, -1)
     x = runs[best].best_x
     policy.set_params(x)
     return PolicyOptimizationResult(x.copy(), float(runs[best].best_f), initial_value, n_iter,
                                     n_eval, any(r.success for r in runs), runs[best].message,
                                     restart_values, n_nan, time.perf_counter() - t0, workers,
-                                    n_flat)
+                                    n_flat, best)
