@@ -1,9 +1,13 @@
-"""Many-seed learning study of PilcoAgent on the pendulum (issue 4's acceptance; also PBP/CP).
+"""Many-seed learning study of PilcoAgent on one system (issue 4's acceptance; also PBP/CP).
 
     python benchmarks/bench_agent_seeds.py --dynamics gp --seeds 20 --iterations 10 --jobs 2
     python benchmarks/bench_agent_seeds.py --dynamics pbp-diagonal
+    python benchmarks/bench_agent_seeds.py --env pilco/PendubotSwingUp-v0 --dynamics sparse-gp \
+        --stop-after-success 0 --jobs 2
 
-Each run: 1 random trial + ``--iterations`` learning iterations with the thesis defaults.
+Each run: ``PilcoAgent(env=..., dynamics=..., seed=...)`` with the task's defaults (the
+pendulum: the thesis'; another system: its ``agent_defaults``, policy size included), 1 random
+trial + ``--iterations`` learning iterations (default: the task's ``n_iterations``).
 Prints one line per finished run and, at the end, the success rate (a success within the
 iterations), the median and worst number of learning trials to the first successful trial, the
 seconds of interaction (random trial included) *up to and including* that trial and *before* it
@@ -20,23 +24,28 @@ import time
 import numpy as np
 from joblib import Parallel, delayed
 
+PENDULUM = "pilco/PendulumODE-v0"
 
-def run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_after_success):
+
+def run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_after_success,
+            env_id=PENDULUM):
     """One seeded run; an exception is recorded in the result, not raised (a sweep must not
     lose its finished runs to one failure)."""
     import traceback
     try:
         return _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs,
-                        stop_after_success)
+                        stop_after_success, env_id)
     except Exception as exc:  # noqa: BLE001 - reported per run
-        return {"seed": seed, "dynamics": dynamics, "dynamics_kwargs": dynamics_kwargs,
+        return {"seed": seed, "env": env_id, "dynamics": dynamics,
+                "dynamics_kwargs": dynamics_kwargs,
                 "agent_kwargs": agent_kwargs, "iterations": iterations, "success": False,
                 "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(),
                 "first_success_iteration": None, "interaction_s_to_success": None,
                 "final_success": False, "trial_returns": [], "wall_clock_s": float("nan")}
 
 
-def _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_after_success):
+def _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_after_success,
+             env_id):
     import gymnasium as gym
     from threadpoolctl import threadpool_limits
 
@@ -45,9 +54,13 @@ def _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_aft
 
     with threadpool_limits(1):
         t0 = time.perf_counter()
-        env = gym.make("pilco/PendulumODE-v0")
-        agent = PilcoAgent("rbf", env, dynamics=dynamics, dynamics_kwargs=dynamics_kwargs,
+        env = gym.make(env_id)
+        # the policy is not named: a named policy would drop the task's policy_kwargs (the
+        # pendulum has none, so this is the RBF policy with 20 bases as before)
+        agent = PilcoAgent(env=env, dynamics=dynamics, dynamics_kwargs=dynamics_kwargs,
                            seed=seed, **agent_kwargs)
+        if iterations is None:
+            iterations = agent.settings["n_iterations"]
         stop = None
         if stop_after_success is not None:
             def stop(agent, record):
@@ -58,7 +71,7 @@ def _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_aft
     hist = agent.history
     first = next((r for r in hist if r["success"]), None)
     return {
-        "seed": seed, "dynamics": dynamics, "dynamics_kwargs": dynamics_kwargs,
+        "seed": seed, "env": env_id, "dynamics": dynamics, "dynamics_kwargs": dynamics_kwargs,
         "agent_kwargs": agent_kwargs, "iterations": iterations,
         "success": first is not None,
         "first_success_iteration": None if first is None else first["iteration"],
@@ -75,17 +88,22 @@ def _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_aft
         "seconds_fit": sum(r["seconds_fit"] for r in hist),
         "seconds_policy": sum(r["seconds_policy"] for r in hist),
         "nan_backoffs": sum(r["opt_nan_backoffs"] for r in hist),
+        # which search was kept per iteration (0: the warm start, k: the k-th fresh restart)
+        "best_searches": [r.get("opt_best_search") for r in hist],
     }
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default=PENDULUM)
     p.add_argument("--dynamics", default="gp")
     p.add_argument("--dynamics-kwargs", default="{}")
     p.add_argument("--agent-kwargs", default="{}")
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--iterations", type=int, default=10)
+    p.add_argument("--iterations", type=int, default=None,
+                   help="learning iterations (default: the task's n_iterations; 10 on the "
+                        "pendulum)")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", default=None)
     p.add_argument("--stop-after-success", type=int, default=None,
@@ -95,23 +113,28 @@ def main():
     dkw, akw = json.loads(a.dynamics_kwargs), json.loads(a.agent_kwargs)
     out = a.out or f"out/bench_agent_{a.dynamics}.jsonl"
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    key = json.dumps([a.dynamics, dkw, akw, a.iterations, a.stop_after_success], sort_keys=True)
+    key = json.dumps([a.env, a.dynamics, dkw, akw, a.iterations, a.stop_after_success],
+                     sort_keys=True)
     done = {}
     if os.path.exists(out):
         for line in open(out):
             r = json.loads(line)
-            if json.dumps([r["dynamics"], r["dynamics_kwargs"], r["agent_kwargs"],
-                           r["iterations"], r.get("stop_after_success")],
+            # records written before --env existed are pendulum runs; iterations None
+            # (the task's) is recorded as the count the run used, so match on the request
+            if json.dumps([r.get("env", PENDULUM), r["dynamics"], r["dynamics_kwargs"],
+                           r["agent_kwargs"], r.get("iterations_requested", r["iterations"]),
+                           r.get("stop_after_success")],
                           sort_keys=True) == key and "error" not in r:
                 done[r["seed"]] = r
     seeds = [s for s in range(a.first_seed, a.first_seed + a.seeds) if s not in done]
     print(f"{len(done)} runs already in {out}; running seeds {seeds}", flush=True)
     results = list(done.values())
     gen = Parallel(n_jobs=a.jobs, return_as="generator_unordered")(
-        delayed(run_one)(s, a.dynamics, dkw, a.iterations, akw, a.stop_after_success)
+        delayed(run_one)(s, a.dynamics, dkw, a.iterations, akw, a.stop_after_success, a.env)
         for s in seeds)
     for r in gen:
         r["stop_after_success"] = a.stop_after_success
+        r["iterations_requested"] = a.iterations
         with open(out, "a") as fh:
             fh.write(json.dumps(r) + "\n")
         results.append(r)
@@ -129,8 +152,9 @@ def main():
     before = [r["interaction_s_before_success"] for r in results
               if r["success"] and r.get("interaction_s_before_success") is not None]
     n_err = sum("error" in r for r in results)
-    print(f"\n{a.dynamics} {dkw}: {n_err} run(s) failed with an error; success "
-          f"{n_ok}/{len(results)} within {a.iterations} "
+    budget = a.iterations or "the task's"
+    print(f"\n{a.env} {a.dynamics} {dkw}: {n_err} run(s) failed with an error; success "
+          f"{n_ok}/{len(results)} within {budget} "
           f"iterations; final-trial success {sum(r['final_success'] for r in results)}/"
           f"{len(results)}")
     if its:
