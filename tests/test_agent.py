@@ -540,6 +540,44 @@ def test_centre_pool_is_seeded_from_the_agents_seed():
     assert PilcoAgent("rbf", make_env()).seed_entropy != u.seed_entropy
 
 
+def test_policy_centres_start_draws_the_centres_from_the_start_distribution():
+    env = gym.make("pilco/CartPoleSwingUp-v0")
+    a = PilcoAgent(env=env, seed=3, policy_centres="start")
+    b = PilcoAgent(env=gym.make("pilco/CartPoleSwingUp-v0"), seed=3)
+    assert (a.settings["policy_centres"], b.settings["policy_centres"]) == ("start", "visited")
+    pool_a = a._policy_init_kwargs()["centres"]                  # [n, x, v, omega, sin, cos]
+    a.buffer.append(*_random_trial(a, env))
+    b.buffer.append(*_random_trial(b, env))
+    pool_b = b._policy_init_kwargs()["centres"]
+    m0, S0 = a.start_distribution()                              # hanging, std 0.1 each
+    # start: about N(m0, S0) mapped to policy inputs (cos theta near 1); visited: angles
+    # uniform on the circle
+    assert np.all(pool_a[:, 4] > np.cos(6 * 0.1))
+    np.testing.assert_allclose(pool_a[:, :3].mean(axis=0), m0[:3], atol=0.02)
+    np.testing.assert_allclose(pool_a[:, :3].std(axis=0), np.sqrt(np.diag(S0))[:3], rtol=0.1)
+    assert np.mean(pool_b[:, 4] < 0) > 0.3
+    # the same standard normals either way, and the same pool again (seeded)
+    np.testing.assert_array_equal(pool_a, a._policy_init_kwargs()["centres"])
+    with pytest.raises(ValueError, match="policy_centres must be one of"):
+        PilcoAgent(env=env, policy_centres="data")
+    c = PilcoAgent.from_state(a.get_state())
+    assert c.settings["policy_centres"] == "start"
+
+
+def _random_trial(agent, env):
+    """One 10-step trial of random actions as buffer rows ``(states, actions, next_states)``."""
+    obs, _ = env.reset(seed=0)
+    xs, us, ys = [], [], []
+    for _ in range(10):
+        u = env.action_space.sample()
+        nxt, *_ = env.step(u)
+        xs.append(obs)
+        us.append(u)
+        ys.append(nxt)
+        obs = nxt
+    return np.array(xs, float), np.array(us, float), np.array(ys, float)
+
+
 def test_get_state_from_state_round_trip(trained):
     state = trained.get_state()
     json.dumps(state["meta"], allow_nan=False)       # plain JSON

@@ -85,12 +85,20 @@ CENTRE_POOL_SIZE = 1000
 
 
 def centre_pool(states: np.ndarray, layout: StateLayout, rng: np.random.Generator,
-                n: int = CENTRE_POOL_SIZE) -> np.ndarray:
-    """Policy inputs ``[n, P]`` the RBF centres are drawn from: states around the visited
-    ``states [N, D]`` (``~ N(mean, (2 std)^2)`` per dimension), every angle uniform on the
-    circle instead (so that basis functions exist near the target too)."""
+                n: int = CENTRE_POOL_SIZE, start=None) -> np.ndarray:
+    """Policy inputs ``[n, P]`` the RBF centres are drawn from. Default: states around the
+    visited ``states [N, D]`` (``~ N(mean, (2 std)^2)`` per dimension), every angle uniform on
+    the circle instead (so that basis functions exist near the target too). With ``start =
+    (m0 [D], S0 [D, D])``: states drawn from that distribution, mapped to policy inputs (PILCO's
+    reference scenarios place their policies' centres so: the policy acts where the system
+    starts). The same standard-normal numbers of ``rng`` are used either way."""
+    z = rng.standard_normal((n, layout.state_dim))
+    if start is not None:
+        m0, S0 = start
+        w, V = np.linalg.eigh(0.5 * (S0 + S0.T))
+        return layout.policy_point(m0 + (z * np.sqrt(np.maximum(w, 0.0))) @ V.T)
     mean, std = states.mean(axis=0), states.std(axis=0) + 1e-3
-    pool = mean + 2 * std * rng.standard_normal((n, layout.state_dim))
+    pool = mean + 2 * std * z
     A = list(layout.angle_dims)
     if A:
         pool[:, A] = rng.uniform(-np.pi, np.pi, (len(A), n)).T
@@ -159,7 +167,10 @@ class PilcoAgent:
         along it first, while after a success the searches polish a policy that already
         works and gain < 0.2 in J over 100 iterations, ``benchmarks/bench_search_trace.py``),
         opt_max_iter_solved (the L-BFGS iterations once a trial has succeeded; default
-        opt_max_iter's value), exploration (``b`` of eq. 3.10, 0), discount (1).
+        opt_max_iter's value), exploration (``b`` of eq. 3.10, 0), discount (1),
+        policy_centres (where a fresh RBF policy's centres are drawn: ``"visited"``, around the
+        visited states with angles uniform, or ``"start"``, from the planning start
+        distribution as PILCO's reference scenarios do; ``"visited"``).
 
     Seeding: ``seed`` (an int, or ``None`` for fresh OS entropy kept as ``seed_entropy``)
     seeds the agent's generator ``rng``, from which every trial's reset seed and random
@@ -182,7 +193,7 @@ class PilcoAgent:
                  trial_steps=None, opt_max_iter=None, opt_restarts=None,
                  opt_ftol_solved=None, opt_max_iter_solved=None, exploration=None,
                  discount=None, action_repeat=None, start_distribution=None,
-                 seed: int | None = None, verbose: int = 0,
+                 policy_centres=None, seed: int | None = None, verbose: int = 0,
                  tensorboard_log: str | None = None):
         if task is not None and not isinstance(task, TaskSpec):
             raise TypeError(f"task must be a pilco_agent.task.TaskSpec, got "
@@ -194,7 +205,7 @@ class PilcoAgent:
                      opt_restarts=opt_restarts, opt_ftol_solved=opt_ftol_solved,
                      opt_max_iter_solved=opt_max_iter_solved, exploration=exploration,
                      discount=discount, action_repeat=action_repeat,
-                     start_distribution=start_distribution)
+                     start_distribution=start_distribution, policy_centres=policy_centres)
         self._explicit: dict[str, Any] = {k: check_setting(k, v) for k, v in given.items()
                                           if v is not None}
         parts = dict(policy=policy, policy_kwargs=policy_kwargs, dynamics=dynamics,
@@ -363,10 +374,14 @@ class PilcoAgent:
         return np.random.default_rng(self.seed_entropy)
 
     def _policy_init_kwargs(self) -> dict:
-        """RBF centres come from :func:`centre_pool`; other policies take no settings."""
+        """RBF centres come from :func:`centre_pool` (around the visited states, or from the
+        planning start distribution with ``policy_centres="start"``); other policies take no
+        settings."""
         if not isinstance(self.policy, RBFPolicy):
             return {}
-        return {"centres": centre_pool(self.buffer.states, self.layout, self.centre_pool_rng())}
+        start = self.start_distribution() if self.settings["policy_centres"] == "start" else None
+        return {"centres": centre_pool(self.buffer.states, self.layout, self.centre_pool_rng(),
+                                       start=start)}
 
     def _run_trial(self, n_steps: int, random: bool = False) -> Trial:
         """One trial; an exception from the env (or a bad observation) becomes a

@@ -35,15 +35,21 @@ SETTING_DEFAULTS: dict[str, Any] = {
     "opt_max_iter": 100, "opt_restarts": 1, "opt_ftol_solved": 1e-6,
     "opt_max_iter_solved": None, "exploration": 0.0,
     "discount": 1.0, "action_repeat": 1, "start_distribution": "task",
+    "policy_centres": "visited",
 }
 #: settings added after archive format 2 first shipped: a stored state without them gets
 #: these values (what every agent did before they existed)
 LATER_SETTINGS: dict[str, Any] = {"action_repeat": 1, "start_distribution": "task",
-                                  "opt_ftol_solved": DEFAULT_FTOL, "opt_max_iter_solved": None}
+                                  "opt_ftol_solved": DEFAULT_FTOL, "opt_max_iter_solved": None,
+                                  "policy_centres": "visited"}
 TRIAL_STEPS_WORDS = ("initial", "horizon")
 #: ``start_distribution``: ``"task"`` (the declared start, else the observed starts' mean with
 #: ``1e-2 I``) or ``"observed"`` (mean and covariance of the observed starts)
 START_DISTRIBUTIONS = ("task", "observed")
+#: ``policy_centres``: where a fresh RBF policy's centres are drawn (``centre_pool``):
+#: ``"visited"`` (around the visited states, angles uniform) or ``"start"`` (from the planning
+#: start distribution, as PILCO's reference scenarios initialise their policies)
+POLICY_CENTRES = ("visited", "start")
 
 
 def _is_int(v) -> bool:
@@ -89,6 +95,11 @@ def check_setting(name: str, value) -> Any:
     if name == "start_distribution":
         if value not in START_DISTRIBUTIONS:
             raise ValueError(f"start_distribution must be one of {list(START_DISTRIBUTIONS)}, "
+                             f"got {value!r}")
+        return value
+    if name == "policy_centres":
+        if value not in POLICY_CENTRES:
+            raise ValueError(f"policy_centres must be one of {list(POLICY_CENTRES)}, "
                              f"got {value!r}")
         return value
     if name in ("opt_max_iter", "opt_restarts"):
