@@ -218,8 +218,11 @@ class CartPoleSwingUpEnv(ODEEnv):
     `env.unwrapped.task_spec` (a `pilco_agent.task.TaskSpec`): `dt`, `angle_dims=(3,)`, the
     start distribution, the saturating cost above (`weights` on the features
     `[p, v, omega, th, sin th, cos th]`), horizon 40, `agent_defaults` of the reference (1 random
-    trial, 15 iterations, RBF policy with 10 bases, `dynamics="sparse-gp"`: the reference's
-    `gp1d` with 300 shared pseudo-inputs, the exact GP until the data outgrow them).
+    trial, 15 iterations, RBF policy with 10 bases whose centres a fresh policy draws from the
+    start distribution (`policy_centres="start"`, as the reference's `settings_cp.m`; with
+    centres around the visited states tuning seeds 0 and 2 never succeeded in 15 iterations,
+    with these both did), `dynamics="sparse-gp"`: the reference's `gp1d` with 300 shared
+    pseudo-inputs, the exact GP until the data outgrow them).
     **Success**: the tip within **0.1 m** (a fifth of the pole's length, as the pendulum's
     0.2 m of 1 m) of `(0, l)` for the last 1 s of the episode.
 
@@ -248,7 +251,8 @@ class CartPoleSwingUpEnv(ODEEnv):
     target = (0.0, 0.0, 0.0, float(np.pi))
     goal_description = "upright above the cart's rest point"
     agent_defaults = {"n_random_trials": 1, "horizon_extension": 0.0, "n_iterations": 15,  # noqa: RUF012
-                      "dynamics": "sparse-gp", "policy_kwargs": {"n_basis": 10}}
+                      "dynamics": "sparse-gp", "policy_kwargs": {"n_basis": 10},
+                      "policy_centres": "start"}
     tip_distance_fn = staticmethod(cartpole_tip_distance)
 
     def _derivative_batch(self, x, u):

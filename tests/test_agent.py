@@ -542,9 +542,10 @@ def test_centre_pool_is_seeded_from_the_agents_seed():
 
 def test_policy_centres_start_draws_the_centres_from_the_start_distribution():
     env = gym.make("pilco/CartPoleSwingUp-v0")
-    a = PilcoAgent(env=env, seed=3, policy_centres="start")
-    b = PilcoAgent(env=gym.make("pilco/CartPoleSwingUp-v0"), seed=3)
+    a = PilcoAgent(env=env, seed=3)                  # the cart-pole task's default: "start"
+    b = PilcoAgent(env=gym.make("pilco/CartPoleSwingUp-v0"), seed=3, policy_centres="visited")
     assert (a.settings["policy_centres"], b.settings["policy_centres"]) == ("start", "visited")
+    assert PilcoAgent("rbf", make_env()).settings["policy_centres"] == "visited"  # library's
     pool_a = a._policy_init_kwargs()["centres"]                  # [n, x, v, omega, sin, cos]
     a.buffer.append(*_random_trial(a, env))
     b.buffer.append(*_random_trial(b, env))
