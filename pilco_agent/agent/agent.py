@@ -616,9 +616,11 @@ class PilcoAgent:
             "opt_iterations": res.n_iterations, "opt_evaluations": res.n_evaluations,
             "opt_success": res.success, "opt_message": res.message,
             "opt_nan_backoffs": res.n_nan_backoffs, "opt_flat_iterations": res.n_flat_iterations,
-            # which search won (0: the warm start) and the best fresh restart's final value
+            # which search won (0: the warm start) and the best finite final value of the
+            # fresh restarts (None: no restart ran, or none ever saw a finite value)
             "opt_best_search": res.best_search,
-            "opt_fresh_best": min(res.restart_values[1:]) if len(res.restart_values) > 1 else None,
+            "opt_fresh_best": min((v for v in res.restart_values[1:] if np.isfinite(v)),
+                                  default=None),
             "seconds_fit": t1 - t0, "seconds_policy": t2 - t1, "seconds_trial": t3 - t2,
             "done": bool(done),
         }
