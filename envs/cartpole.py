@@ -219,9 +219,9 @@ class CartPoleSwingUpEnv(ODEEnv):
     start distribution, the saturating cost above (`weights` on the features
     `[p, v, omega, th, sin th, cos th]`), horizon 40, `agent_defaults` of the reference (1 random
     trial, 15 iterations, RBF policy with 10 bases whose centres a fresh policy draws from the
-    start distribution (`policy_centres="start"`, as the reference's `settings_cp.m`; with
-    centres around the visited states tuning seeds 0 and 2 never succeeded in 15 iterations,
-    with these both did), `dynamics="sparse-gp"`: the reference's `gp1d` with 300 shared
+    start distribution (`policy_centres="start"`, as the reference's `settings_cp.m`; on
+    tuning seeds 0-2 it solved 2 of 3 within 15 iterations, centres around the visited states
+    1 of 3, a different one), `dynamics="sparse-gp"`: the reference's `gp1d` with 300 shared
     pseudo-inputs, the exact GP until the data outgrow them).
     **Success**: the tip within **0.1 m** (a fifth of the pole's length, as the pendulum's
     0.2 m of 1 m) of `(0, l)` for the last 1 s of the episode.
