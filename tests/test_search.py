@@ -46,6 +46,9 @@ def run(n_jobs, seed=7, n_restarts=2, max_iter=8):
     return res, policy
 
 
+# slow tier: inside the fast tier's two pytest-xdist workers its two loky workers took 278 s
+# on 2 cores (session 10, idle machine; 35 s for the whole file run alone)
+@pytest.mark.slow
 def test_parallel_restarts_equal_serial_bit_for_bit():
     serial, p1 = run(1)
     parallel, p2 = run(2)
