@@ -54,13 +54,13 @@ def test_learning_run_behaviour(trained):
         assert r["predicted_trial_return"] <= r["predicted_return"] + 1e-12
         assert set(r) >= {"predicted_return", "trial_return", "seconds_fit", "seconds_policy",
                           "seconds_trial", "opt_iterations", "success", "model_seconds"}
-        # before a success a fresh restart runs beside the warm start; the kept search is
-        # the one with the lower value (the fresh restart's final value bounds it)
-        if not r["success"] or r["iteration"] == 1:
-            assert r["opt_best_search"] in (0, 1)
+        # until a trial has succeeded one fresh restart runs beside the warm start (search 1),
+        # after that none; the kept value is at most the restart's final value
+        solved_before = any(q["success"] for q in a.history[:r["iteration"] - 1])
+        assert (r["opt_fresh_best"] is None) == solved_before
+        assert r["opt_best_search"] in ((0,) if solved_before else (0, 1))
         if r["opt_fresh_best"] is not None:
             assert r["opt_value"] <= r["opt_fresh_best"] + 1e-12
-    assert any(r["opt_fresh_best"] is not None for r in a.history)
     traj = a.last_trajectory
     assert traj.means.shape == (a.history[-1]["horizon"] + 1, 2)
 
@@ -547,8 +547,8 @@ def test_policy_centres_start_draws_the_centres_from_the_start_distribution():
     assert (a.settings["policy_centres"], b.settings["policy_centres"]) == ("start", "visited")
     assert PilcoAgent("rbf", make_env()).settings["policy_centres"] == "visited"  # library's
     pool_a = a._policy_init_kwargs()["centres"]                  # [n, x, v, omega, sin, cos]
-    a.buffer.append(*_random_trial(a, env))
-    b.buffer.append(*_random_trial(b, env))
+    for agent in (a, b):                                         # one random trial each
+        agent._store_trial(agent._run_trial(10, random=True))
     pool_b = b._policy_init_kwargs()["centres"]
     m0, S0 = a.start_distribution()                              # hanging, std 0.1 each
     # start: about N(m0, S0) mapped to policy inputs (cos theta near 1); visited: angles
@@ -563,20 +563,6 @@ def test_policy_centres_start_draws_the_centres_from_the_start_distribution():
         PilcoAgent(env=env, policy_centres="data")
     c = PilcoAgent.from_state(a.get_state())
     assert c.settings["policy_centres"] == "start"
-
-
-def _random_trial(agent, env):
-    """One 10-step trial of random actions as buffer rows ``(states, actions, next_states)``."""
-    obs, _ = env.reset(seed=0)
-    xs, us, ys = [], [], []
-    for _ in range(10):
-        u = env.action_space.sample()
-        nxt, *_ = env.step(u)
-        xs.append(obs)
-        us.append(u)
-        ys.append(nxt)
-        obs = nxt
-    return np.array(xs, float), np.array(us, float), np.array(ys, float)
 
 
 def test_get_state_from_state_round_trip(trained):
