@@ -541,6 +541,7 @@ def test_centre_pool_is_seeded_from_the_agents_seed():
 
 
 def test_policy_centres_start_draws_the_centres_from_the_start_distribution():
+    """'start', 'visited' and 'start+target' centre pools (the cart-pole's hanging start)."""
     env = gym.make("pilco/CartPoleSwingUp-v0")
     a = PilcoAgent(env=env, seed=3)                  # the cart-pole task's default: "start"
     b = PilcoAgent(env=gym.make("pilco/CartPoleSwingUp-v0"), seed=3, policy_centres="visited")
@@ -563,6 +564,16 @@ def test_policy_centres_start_draws_the_centres_from_the_start_distribution():
         PilcoAgent(env=env, policy_centres="data")
     c = PilcoAgent.from_state(a.get_state())
     assert c.settings["policy_centres"] == "start"
+    # start+target: the first half of the pool as "start", the second half around the
+    # cost's target (upright, cos theta near -1) with the start's spread, same normals
+    d = PilcoAgent(env=gym.make("pilco/CartPoleSwingUp-v0"), seed=3,
+                   policy_centres="start+target")
+    pool_d = d._policy_init_kwargs()["centres"]
+    half = len(pool_d) // 2
+    np.testing.assert_array_equal(pool_d[:half], pool_a[:half])
+    np.testing.assert_allclose(pool_d[half:, :3], pool_a[half:, :3], atol=1e-12)  # target 0
+    assert np.all(pool_d[half:, 4] < -np.cos(6 * 0.1))
+    np.testing.assert_allclose(pool_d[half:, 3], -pool_a[half:, 3], atol=1e-12)   # sin(pi + e)
 
 
 def test_get_state_from_state_round_trip(trained):

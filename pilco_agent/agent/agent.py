@@ -85,18 +85,23 @@ CENTRE_POOL_SIZE = 1000
 
 
 def centre_pool(states: np.ndarray, layout: StateLayout, rng: np.random.Generator,
-                n: int = CENTRE_POOL_SIZE, start=None) -> np.ndarray:
+                n: int = CENTRE_POOL_SIZE, start=None, target=None) -> np.ndarray:
     """Policy inputs ``[n, P]`` the RBF centres are drawn from. Default: states around the
     visited ``states [N, D]`` (``~ N(mean, (2 std)^2)`` per dimension), every angle uniform on
     the circle instead (so that basis functions exist near the target too). With ``start =
     (m0 [D], S0 [D, D])``: states drawn from that distribution, mapped to policy inputs (PILCO's
     reference scenarios place their policies' centres so: the policy acts where the system
-    starts). The same standard-normal numbers of ``rng`` are used either way."""
+    starts); with ``target [D]`` too, the second half of the pool is drawn around ``target``
+    with the start's covariance (basis functions where the policy must hold the system). The
+    same standard-normal numbers of ``rng`` are used in every case."""
     z = rng.standard_normal((n, layout.state_dim))
     if start is not None:
         m0, S0 = start
         w, V = np.linalg.eigh(0.5 * (S0 + S0.T))
-        return layout.policy_point(m0 + (z * np.sqrt(np.maximum(w, 0.0))) @ V.T)
+        means = np.tile(np.asarray(m0, float), (n, 1))
+        if target is not None:
+            means[n // 2:] = np.asarray(target, float)
+        return layout.policy_point(means + (z * np.sqrt(np.maximum(w, 0.0))) @ V.T)
     mean, std = states.mean(axis=0), states.std(axis=0) + 1e-3
     pool = mean + 2 * std * z
     A = list(layout.angle_dims)
@@ -169,8 +174,10 @@ class PilcoAgent:
         opt_max_iter_solved (the L-BFGS iterations once a trial has succeeded; default
         opt_max_iter's value), exploration (``b`` of eq. 3.10, 0), discount (1),
         policy_centres (where a fresh RBF policy's centres are drawn: ``"visited"``, around the
-        visited states with angles uniform, or ``"start"``, from the planning start
-        distribution as PILCO's reference scenarios do; ``"visited"``).
+        visited states with angles uniform; ``"start"``, from the planning start
+        distribution as PILCO's reference scenarios do; ``"start+target"``, half from the
+        start distribution and half around the cost's target with the start's spread, so that
+        a swing-up policy has basis functions where it must balance; ``"visited"``).
 
     Seeding: ``seed`` (an int, or ``None`` for fresh OS entropy kept as ``seed_entropy``)
     seeds the agent's generator ``rng``, from which every trial's reset seed and random
@@ -379,9 +386,11 @@ class PilcoAgent:
         settings."""
         if not isinstance(self.policy, RBFPolicy):
             return {}
-        start = self.start_distribution() if self.settings["policy_centres"] == "start" else None
+        where = self.settings["policy_centres"]
+        start = self.start_distribution() if where in ("start", "start+target") else None
+        target = self.cost.target if where == "start+target" else None
         return {"centres": centre_pool(self.buffer.states, self.layout, self.centre_pool_rng(),
-                                       start=start)}
+                                       start=start, target=target)}
 
     def _run_trial(self, n_steps: int, random: bool = False) -> Trial:
         """One trial; an exception from the env (or a bad observation) becomes a

@@ -47,9 +47,10 @@ TRIAL_STEPS_WORDS = ("initial", "horizon")
 #: ``1e-2 I``) or ``"observed"`` (mean and covariance of the observed starts)
 START_DISTRIBUTIONS = ("task", "observed")
 #: ``policy_centres``: where a fresh RBF policy's centres are drawn (``centre_pool``):
-#: ``"visited"`` (around the visited states, angles uniform) or ``"start"`` (from the planning
-#: start distribution, as PILCO's reference scenarios initialise their policies)
-POLICY_CENTRES = ("visited", "start")
+#: ``"visited"`` (around the visited states, angles uniform), ``"start"`` (from the planning
+#: start distribution, as PILCO's reference scenarios initialise their policies) or
+#: ``"start+target"`` (half from the start distribution, half around the cost's target)
+POLICY_CENTRES = ("visited", "start", "start+target")
 
 
 def _is_int(v) -> bool:
