@@ -218,11 +218,14 @@ class CartPoleSwingUpEnv(ODEEnv):
     `env.unwrapped.task_spec` (a `pilco_agent.task.TaskSpec`): `dt`, `angle_dims=(3,)`, the
     start distribution, the saturating cost above (`weights` on the features
     `[p, v, omega, th, sin th, cos th]`), horizon 40, `agent_defaults` of the reference (1 random
-    trial, 15 iterations, RBF policy with 10 bases whose centres a fresh policy draws from the
-    start distribution (`policy_centres="start"`, as the reference's `settings_cp.m`; on
-    tuning seeds 0-2 it solved 2 of 3 within 15 iterations, centres around the visited states
-    1 of 3, a different one), `dynamics="sparse-gp"`: the reference's `gp1d` with 300 shared
-    pseudo-inputs, the exact GP until the data outgrow them).
+    trial, 15 iterations, RBF policy with 10 bases, `dynamics="sparse-gp"`: the reference's
+    `gp1d` with 300 shared pseudo-inputs, the exact GP until the data outgrow them) but one:
+    a fresh policy draws half its centres from the start distribution (as the reference's
+    `settings_cp.m` draws all of them) and half around the upright target
+    (`policy_centres="start+target"`). With every centre at the hanging start, runs got stuck
+    swinging the pole up and letting it fall (the policy had no basis function where it must
+    balance; seeds 0-2: 2 of 3 solved within 15 iterations), while with half of them at the
+    target tuning seeds 0-7 all solved (`benchmarks/results/cartpole_centres_tuning.txt`).
     **Success**: the tip within **0.1 m** (a fifth of the pole's length, as the pendulum's
     0.2 m of 1 m) of `(0, l)` for the last 1 s of the episode.
 
@@ -252,7 +255,7 @@ class CartPoleSwingUpEnv(ODEEnv):
     goal_description = "upright above the cart's rest point"
     agent_defaults = {"n_random_trials": 1, "horizon_extension": 0.0, "n_iterations": 15,  # noqa: RUF012
                       "dynamics": "sparse-gp", "policy_kwargs": {"n_basis": 10},
-                      "policy_centres": "start"}
+                      "policy_centres": "start+target"}
     tip_distance_fn = staticmethod(cartpole_tip_distance)
 
     def _derivative_batch(self, x, u):

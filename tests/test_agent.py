@@ -543,7 +543,7 @@ def test_centre_pool_is_seeded_from_the_agents_seed():
 def test_policy_centres_start_draws_the_centres_from_the_start_distribution():
     """'start', 'visited' and 'start+target' centre pools (the cart-pole's hanging start)."""
     env = gym.make("pilco/CartPoleSwingUp-v0")
-    a = PilcoAgent(env=env, seed=3)                  # the cart-pole task's default: "start"
+    a = PilcoAgent(env=env, seed=3, policy_centres="start")
     b = PilcoAgent(env=gym.make("pilco/CartPoleSwingUp-v0"), seed=3, policy_centres="visited")
     assert (a.settings["policy_centres"], b.settings["policy_centres"]) == ("start", "visited")
     assert PilcoAgent("rbf", make_env()).settings["policy_centres"] == "visited"  # library's
@@ -566,8 +566,8 @@ def test_policy_centres_start_draws_the_centres_from_the_start_distribution():
     assert c.settings["policy_centres"] == "start"
     # start+target: the first half of the pool as "start", the second half around the
     # cost's target (upright, cos theta near -1) with the start's spread, same normals
-    d = PilcoAgent(env=gym.make("pilco/CartPoleSwingUp-v0"), seed=3,
-                   policy_centres="start+target")
+    d = PilcoAgent(env=gym.make("pilco/CartPoleSwingUp-v0"), seed=3)  # the task's default
+    assert d.settings["policy_centres"] == "start+target"
     pool_d = d._policy_init_kwargs()["centres"]
     half = len(pool_d) // 2
     np.testing.assert_array_equal(pool_d[:half], pool_a[:half])

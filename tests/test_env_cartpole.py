@@ -174,7 +174,7 @@ def test_tip_and_cost_geometry():
     assert spec.agent_defaults == {"n_random_trials": 1, "horizon_extension": 0.0,
                                    "n_iterations": 15, "dynamics": "sparse-gp",
                                    "policy_kwargs": {"n_basis": 10},
-                                   "policy_centres": "start"}
+                                   "policy_centres": "start+target"}
     np.testing.assert_allclose(spec.start_cov, 0.01 * np.eye(4))
 
 
