@@ -1,0 +1,72 @@
+"""Censored statistics of a ``bench_agent_seeds.py`` record file (JSON lines, ``.gz`` or not).
+
+Interaction before the first successful trial (the data its policy was learned from), with the
+runs that never succeeded kept as right-censored at ``--censor-before`` seconds (the
+interaction their last policy was learned from; e.g. the cart-pole: 1 random and 14 learning
+trials of 4 s = 60 s): Kaplan-Meier median and quartiles
+(:func:`pilco_agent.harness.metrics.km_quantiles`), a 95% bootstrap interval of the median
+over seeds, and the success rate with its bootstrap interval.
+
+    python benchmarks/summarise_agent_seeds.py benchmarks/results/cartpole_heldout_s12.jsonl.gz \
+        --censor-before 60
+"""
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import sys
+
+import numpy as np
+
+from pilco_agent.harness.metrics import bootstrap_ci, km_median_ci, km_quantiles
+
+
+def load(path: str) -> list[dict]:
+    """The records of ``path`` (one JSON object per line), sorted by seed."""
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as fh:
+        records = [json.loads(line) for line in fh if line.strip()]
+    if not records:
+        raise ValueError(f"{path}: no records")
+    return sorted(records, key=lambda r: r["seed"])
+
+
+def censored_before(records: list[dict], censor_before: float):
+    """``(times [n], observed [n])``: each run's interaction before its first successful trial,
+    or ``censor_before`` (not observed) for a run that never succeeded or ended on an error."""
+    times, observed = [], []
+    for r in records:
+        ok = bool(r.get("success")) and r.get("interaction_s_before_success") is not None
+        t = float(r["interaction_s_before_success"]) if ok else float(censor_before)
+        if ok and t > censor_before:
+            raise ValueError(f"seed {r['seed']}: success after {t} s, beyond --censor-before "
+                             f"{censor_before} s")
+        times.append(t)
+        observed.append(ok)
+    return np.array(times), np.array(observed)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("records", help="a bench_agent_seeds.py --out file (.jsonl or .jsonl.gz)")
+    p.add_argument("--censor-before", type=float, required=True,
+                   help="seconds of interaction a failed run's last policy was learned from")
+    a = p.parse_args(argv)
+    records = load(a.records)
+    t, ev = censored_before(records, a.censor_before)
+    km = km_quantiles(t, ev)
+    lo, hi = km_median_ci(t, ev)
+    s_lo, s_hi = bootstrap_ci((ev.astype(float),), np.mean, vectorized=True)
+    fmt = lambda v: "never" if v is None or not np.isfinite(v) else f"{v:.1f} s"  # noqa: E731
+    print(f"{a.records}: {len(records)} runs, seeds {records[0]['seed']}-{records[-1]['seed']}")
+    print(f"solved {int(ev.sum())}/{len(records)} (rate {ev.mean():.2f}, 95% bootstrap interval "
+          f"{s_lo:.2f}-{s_hi:.2f}); errors {sum('error' in r for r in records)}")
+    print(f"interaction before the first successful trial, failures censored at "
+          f"{a.censor_before:g} s: Kaplan-Meier median {fmt(km['median'])} (95% bootstrap "
+          f"interval {fmt(lo)} to {fmt(hi)}), quartiles {fmt(km['q25'])} to {fmt(km['q75'])}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

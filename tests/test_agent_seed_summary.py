@@ -1,0 +1,49 @@
+"""benchmarks/summarise_agent_seeds.py: the README's censored cart-pole figures recomputed from
+the committed records, and the censoring of failed runs."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import summarise_agent_seeds as sas  # noqa: E402
+
+from pilco_agent.harness.metrics import km_quantiles  # noqa: E402
+
+HELDOUT = ROOT / "benchmarks" / "results" / "cartpole_heldout_s12.jsonl.gz"
+
+
+def test_heldout_cartpole_figures_recomputed(capsys):
+    assert sas.main([str(HELDOUT), "--censor-before", "60"]) == 0
+    out = capsys.readouterr().out
+    assert "solved 18/20" in out
+    assert "Kaplan-Meier median 28.0 s" in out
+    assert "quartiles 16.0 s to 32.0 s" in out
+
+
+def test_failures_are_censored_not_dropped():
+    recs = [{"seed": 0, "success": True, "interaction_s_before_success": 8.0},
+            {"seed": 1, "success": False, "interaction_s_before_success": None},
+            {"seed": 2, "success": False, "interaction_s_before_success": None},
+            {"seed": 3, "error": "boom", "success": False}]
+    t, ev = sas.censored_before(recs, 60.0)
+    np.testing.assert_array_equal(t, [8.0, 60.0, 60.0, 60.0])
+    np.testing.assert_array_equal(ev, [True, False, False, False])
+    # three of four never succeeded: the median is never reached (dropping them would say 8 s)
+    assert km_quantiles(t, ev)["median"] is None
+
+
+def test_success_beyond_the_censoring_time_is_refused():
+    recs = [{"seed": 0, "success": True, "interaction_s_before_success": 80.0}]
+    with pytest.raises(ValueError, match="beyond --censor-before"):
+        sas.censored_before(recs, 60.0)
+
+
+def test_empty_record_file_is_refused(tmp_path):
+    p = tmp_path / "empty.jsonl"
+    p.write_text("")
+    with pytest.raises(ValueError, match="no records"):
+        sas.load(str(p))
