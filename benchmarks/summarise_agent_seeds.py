@@ -5,7 +5,9 @@ runs that never succeeded kept as right-censored at ``--censor-before`` seconds 
 interaction their last policy was learned from; e.g. the cart-pole: 1 random and 14 learning
 trials of 4 s = 60 s): Kaplan-Meier median and quartiles
 (:func:`pilco_agent.harness.metrics.km_quantiles`), a 95% bootstrap interval of the median
-over seeds, and the success rate with its bootstrap interval.
+over seeds, and the success rate with its bootstrap interval. Then what the records say of the
+runs that need a look: the planned J (the model's predicted return) per iteration of each run
+that never succeeded, and the runs whose policy search backed off from a non-finite objective.
 
     python benchmarks/summarise_agent_seeds.py benchmarks/results/cartpole_heldout_s12.jsonl.gz \
         --censor-before 60
@@ -65,6 +67,12 @@ def main(argv=None) -> int:
     print(f"interaction before the first successful trial, failures censored at "
           f"{a.censor_before:g} s: Kaplan-Meier median {fmt(km['median'])} (95% bootstrap "
           f"interval {fmt(lo)} to {fmt(hi)}), quartiles {fmt(km['q25'])} to {fmt(km['q75'])}")
+    for r in records:
+        if not r.get("success") and r.get("predicted_returns"):
+            print(f"seed {r['seed']} never succeeded; planned J per iteration "
+                  f"{np.round(r['predicted_returns'], 1).tolist()}")
+    backoffs = {r["seed"]: r["nan_backoffs"] for r in records if r.get("nan_backoffs")}
+    print(f"line-search back-offs from a non-finite objective (seed: count): {backoffs or 'none'}")
     return 0
 
 

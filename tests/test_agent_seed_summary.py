@@ -22,6 +22,10 @@ def test_heldout_cartpole_figures_recomputed(capsys):
     assert "solved 18/20" in out
     assert "Kaplan-Meier median 28.0 s" in out
     assert "quartiles 16.0 s to 32.0 s" in out
+    assert "95% bootstrap interval 20.0 s to 32.0 s" in out
+    assert "rate 0.90, 95% bootstrap interval 0.75-1.00" in out
+    assert "(seed: count): {25: 17, 37: 1, 38: 3, 39: 33}" in out
+    assert "seed 27 never succeeded" in out and "seed 36 never succeeded" in out
 
 
 def test_failures_are_censored_not_dropped():
