@@ -20,7 +20,8 @@ Nothing was tuned on the seeds reported.
     python benchmarks/bench_inverted_pendulum_sb3.py --agents sac,td3 --seeds 10 \\
         --out benchmarks/results/inverted_pendulum_sb3.jsonl
     python benchmarks/bench_inverted_pendulum_sb3.py --summarise \\
-        benchmarks/results/inverted_pendulum_sb3.jsonl   # the table, no training
+        benchmarks/results/inverted_pendulum_sb3.jsonl \\
+        --pilco benchmarks/results/inverted_pendulum_s14.txt --plot ip.png   # no training
 
 Rerunning with the same ``--out`` skips the (agent, seed) pairs already recorded.
 """
@@ -104,28 +105,90 @@ def load(path: Path) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+def load_pilco(path: Path, threshold: float = 950.0) -> list[dict]:
+    """PILCO's seeds from a ``bench_inverted_pendulum.py`` output file, as records of this
+    script: the event at the seed's ``env_steps`` (all its interaction; PILCO is evaluated
+    once, at the end) when its mean return reached ``threshold``, else censored there."""
+    records = []
+    for line in Path(path).read_text().splitlines():
+        parts = line.split()
+        if len(parts) < 7 or not parts[0].isdigit():
+            continue
+        seed, steps, mean_return, learn_s = int(parts[0]), int(parts[1]), float(parts[3]), \
+            float(parts[5])
+        records.append({"agent": "pilco-gp", "seed": seed, "budget": steps,
+                        "steps_to_threshold": steps if mean_return >= threshold else None,
+                        "seconds": learn_s,
+                        "curve": [{"env_steps": steps, "mean_return": mean_return}]})
+    if not records:
+        raise ValueError(f"{path}: no seed lines of bench_inverted_pendulum.py")
+    return records
+
+
+def _times_events(rs: list[dict]):
+    times = np.array([r["steps_to_threshold"] or r["budget"] for r in rs], dtype=float)
+    events = np.array([r["steps_to_threshold"] is not None for r in rs])
+    return times, events
+
+
 def summarise(records: list[dict]) -> str:
     """One line per agent: runs, runs reaching the bar, the Kaplan-Meier median of the steps to
     the bar (runs that never reach it censored at their budget) with its 95% bootstrap
-    interval, the range of the steps of the runs that reached it, the median wall clock."""
+    interval, the range of the steps of the runs that reached it, the median wall clock;
+    with a ``pilco-gp`` agent among the records, each agent's KM median over PILCO's."""
     from pilco_agent.harness.metrics import km_median_ci, km_quantiles
 
     def cell(v):
         return "never" if v is None or not np.isfinite(v) else f"{v:.0f}"
+    medians = {}
     lines = ["agent     runs  reached  KM median steps [95% CI]  steps of reached runs  "
              "median wall clock s"]
     for kind in sorted({r["agent"] for r in records}):
         rs = [r for r in records if r["agent"] == kind]
-        times = np.array([r["steps_to_threshold"] or r["budget"] for r in rs], dtype=float)
-        events = np.array([r["steps_to_threshold"] is not None for r in rs])
-        med = km_quantiles(times, events)["median"]
+        times, events = _times_events(rs)
+        med = medians[kind] = km_quantiles(times, events)["median"]
         lo, hi = km_median_ci(times, events)
         reached = times[events]
         rng = f"{reached.min():.0f}..{reached.max():.0f}" if events.any() else "-"
         ci = f"{cell(med)} [{cell(lo)}, {cell(hi)}]"
         lines.append(f"{kind:8s}  {len(rs):4d}  {events.sum():7d}  {ci:>24s}  {rng:>21s}  "
                      f"{np.median([r['seconds'] for r in rs]):19.0f}")
+    if medians.get("pilco-gp"):
+        ref = medians["pilco-gp"]
+        ratios = ", ".join(f"{k} " + ("never" if m is None else f"{m / ref:.1f}x")
+                           for k, m in medians.items() if k != "pilco-gp")
+        lines.append(f"KM median steps over PILCO's: {ratios}")
     return "\n".join(lines)
+
+
+def plot(records: list[dict], path: Path, threshold: float = 950.0) -> None:
+    """Fraction of an agent's seeds that have reached mean return ``threshold`` against the
+    environment steps of interaction (Kaplan-Meier, ``1 - S(t)``; log-scaled steps), saved to
+    ``path``."""
+    from scipy import stats
+
+    from pilco_agent.plots import pyplot
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for kind in sorted({r["agent"] for r in records}):
+        times, events = _times_events([r for r in records if r["agent"] == kind])
+        label = f"{kind} ({events.sum()}/{len(times)})"
+        if not events.any():
+            ax.plot([GRID[0], times.max()], [0, 0], label=label)
+            continue
+        sf = stats.ecdf(stats.CensoredData(uncensored=times[events], right=times[~events])).sf
+        x = np.concatenate([[GRID[0]], sf.quantiles, [times.max()]])
+        y = 1.0 - np.concatenate([[1.0], sf.probabilities, [sf.probabilities[-1]]])
+        ax.step(x, y, where="post", label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("environment steps of interaction (0.04 s each)")
+    ax.set_ylabel(f"fraction of seeds at mean return >= {threshold:g}")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{ENV_ID}: interaction until the policy balances")
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
@@ -138,11 +201,22 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--threshold", type=float, default=950.0)
     p.add_argument("--out", type=Path, default=Path("inverted_pendulum_sb3.jsonl"))
-    p.add_argument("--summarise", type=Path, default=None, metavar="RECORDS",
+    p.add_argument("--summarise", type=Path, nargs="+", default=None, metavar="RECORDS",
                    help="print the table of these records and exit")
+    p.add_argument("--pilco", type=Path, default=None, metavar="TXT",
+                   help="add PILCO's seeds from a bench_inverted_pendulum.py output file")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="with --summarise: also save the fraction of seeds at the bar "
+                        "against interaction")
     args = p.parse_args(argv)
     if args.summarise is not None:
-        print(summarise(load(args.summarise)))
+        records = [r for path in args.summarise for r in load(path)]
+        if args.pilco is not None:
+            records += load_pilco(args.pilco, args.threshold)
+        print(summarise(records))
+        if args.plot is not None:
+            plot(records, args.plot, args.threshold)
+            print(f"saved {args.plot}")
         return 0
     kinds = [k.strip() for k in args.agents.split(",") if k.strip()]
     unknown = [k for k in kinds if k not in SETTINGS]

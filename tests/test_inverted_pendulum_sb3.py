@@ -56,3 +56,21 @@ def test_short_sac_run_records_the_grid(tmp_path):
     # the evaluation is PILCO's benchmark's own function (the same seeded episodes)
     import bench_inverted_pendulum as ip
     assert ipsb3.evaluate is ip.evaluate
+
+
+def test_pilco_seeds_read_from_the_committed_record(tmp_path):
+    recs = ipsb3.load_pilco(ROOT / "benchmarks" / "results" / "inverted_pendulum_s14.txt")
+    assert sorted(r["seed"] for r in recs) == list(range(10))
+    assert all(256 <= r["steps_to_threshold"] <= 300 for r in recs)
+    table = ipsb3.summarise(recs + [_rec("sac", 0, 6000), _rec("sac", 1, None)])
+    assert "pilco-gp    10       10            257 [256, 262]" in table
+    assert "KM median steps over PILCO's: sac 23.3x" in table
+    ipsb3.plot(recs, tmp_path / "ip.png")
+    assert (tmp_path / "ip.png").stat().st_size > 1000
+
+
+def test_pilco_record_without_seed_lines_is_refused(tmp_path):
+    bad = tmp_path / "x.txt"
+    bad.write_text("# nothing here\n")
+    with pytest.raises(ValueError, match="no seed lines"):
+        ipsb3.load_pilco(bad)
