@@ -74,3 +74,15 @@ def test_pilco_record_without_seed_lines_is_refused(tmp_path):
     bad.write_text("# nothing here\n")
     with pytest.raises(ValueError, match="no seed lines"):
         ipsb3.load_pilco(bad)
+
+
+def test_report_table_recomputed_from_the_committed_records():
+    """docs/inverted_pendulum/README.md's table is the --summarise output of the committed
+    records."""
+    results = ROOT / "benchmarks" / "results"
+    records = ipsb3.load(results / "inverted_pendulum_sb3_s15.jsonl.gz")
+    records += ipsb3.load_pilco(results / "inverted_pendulum_s14.txt")
+    report = (ROOT / "docs" / "inverted_pendulum" / "README.md").read_text()
+    table = ipsb3.summarise(records)
+    assert table in report
+    assert "crossq      10       10          1000 [750, 1000]" in table
