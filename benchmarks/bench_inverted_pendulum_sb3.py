@@ -50,26 +50,22 @@ SETTINGS = {
     "crossq": {"learning_starts": 100},
     "sac-hur": {"learning_starts": 100, "train_freq": 1, "gradient_steps": 20},
 }
-CLASSES = {"sac": ("stable_baselines3", "SAC"), "td3": ("stable_baselines3", "TD3"),
-           "tqc": ("sb3_contrib", "TQC"), "crossq": ("sb3_contrib", "CrossQ"),
-           "sac-hur": ("stable_baselines3", "SAC")}
 
 
 def build(kind: str, env, seed: int):
-    """A fresh agent of ``kind`` on ``env`` with :data:`SETTINGS` (CPU, single-threaded)."""
-    import importlib
-
+    """A fresh agent of ``kind`` on ``env`` with :data:`SETTINGS` (CPU, single-threaded); the
+    class is the harness's for that kind (``sac-hur`` is a SAC)."""
     import torch
+
+    from pilco_agent.harness.agents import sb3_class
     torch.set_num_threads(1)
-    module, name = CLASSES[kind]
     settings = dict(SETTINGS[kind])
     std = settings.pop("noise_std", None)
     if std is not None:
         from stable_baselines3.common.noise import NormalActionNoise
         n = env.action_space.shape[0]
         settings["action_noise"] = NormalActionNoise(np.zeros(n), std * np.ones(n))
-    cls = getattr(importlib.import_module(module), name)
-    return cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **settings)
+    return sb3_class(kind)("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **settings)
 
 
 def run(kind: str, seed: int, budget: int, episodes: int, threshold: float) -> dict:
@@ -210,6 +206,9 @@ def main(argv=None) -> int:
                         "against interaction")
     args = p.parse_args(argv)
     if args.summarise is not None:
+        missing = [str(path) for path in args.summarise if not path.exists()]
+        if missing:
+            p.error(f"no such records file: {', '.join(missing)}")
         records = [r for path in args.summarise for r in load(path)]
         if args.pilco is not None:
             records += load_pilco(args.pilco, args.threshold)

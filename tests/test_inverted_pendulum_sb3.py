@@ -86,3 +86,18 @@ def test_report_table_recomputed_from_the_committed_records():
     table = ipsb3.summarise(records)
     assert table in report
     assert "crossq      10       10          1000 [750, 1000]" in table
+
+
+def test_missing_records_file_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        ipsb3.main(["--summarise", str(tmp_path / "none.jsonl")])
+    assert "no such records file" in capsys.readouterr().err
+
+
+def test_every_agent_builds_with_the_harness_class():
+    pytest.importorskip("sb3_contrib", reason="TQC and CrossQ need sb3-contrib")
+    pytest.importorskip("mujoco", reason="InvertedPendulum-v5 needs mujoco (gymnasium[mujoco])")
+    for kind in ipsb3.SETTINGS:
+        agent = ipsb3.build(kind, ipsb3.make_env(), 0)
+        assert agent.learning_starts == 100
+    assert ipsb3.build("sac-hur", ipsb3.make_env(), 0).gradient_steps == 20
