@@ -122,7 +122,10 @@ def load_pilco(path: Path, threshold: float = 950.0) -> list[dict]:
 
 
 def _times_events(rs: list[dict]):
-    times = np.array([r["steps_to_threshold"] or r["budget"] for r in rs], dtype=float)
+    """``(steps [n], reached [n])``: the event's steps, or a censored run's last evaluated
+    steps (the largest grid point within its budget: the follow-up that was observed)."""
+    times = np.array([r["steps_to_threshold"] or r["curve"][-1]["env_steps"] for r in rs],
+                     dtype=float)
     events = np.array([r["steps_to_threshold"] is not None for r in rs])
     return times, events
 
