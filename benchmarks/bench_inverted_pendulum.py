@@ -16,8 +16,8 @@ defaults otherwise (GP dynamics, the default planning horizon: the 1000-step epi
     python benchmarks/bench_inverted_pendulum.py --seeds 10 --opt-max-iter 50 \
         --out benchmarks/results/inverted_pendulum.txt
 
-``--seeds N`` runs seeds ``0..N-1``; ``--seeds a b c`` runs those seeds. Each seed's line is
-written (and flushed) when it finishes.
+``--seeds N`` runs seeds ``0..N-1``; ``--seeds 7-9`` a range, ``--seeds a b c`` those seeds.
+Each seed's line is written (and flushed) when it finishes.
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ import gymnasium as gym
 import numpy as np
 
 from pilco_agent import PilcoAgent
+from pilco_agent.cli import seeds_from_tokens
 
 ENV_ID = "InvertedPendulum-v5"
 #: the user's settings: a cost target and its shape; everything else is the library default
@@ -94,8 +95,8 @@ def run_seed(seed: int, budget: int, episodes: int, opt_max_iter: int | None) ->
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=[10],
-                   help="N (seeds 0..N-1) or a list of seeds")
+    p.add_argument("--seeds", nargs="+", default=["10"],
+                   help="N (seeds 0..N-1), a range (7-9) or a list of seeds (0 3 4 or 0,3,4)")
     p.add_argument("--budget", type=int, default=300, help="environment steps of interaction")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per seed")
     p.add_argument("--opt-max-iter", type=int, default=None,
@@ -103,7 +104,10 @@ def main(argv=None) -> int:
     p.add_argument("--threshold", type=float, default=950.0)
     p.add_argument("--out", default=None, help="also append the lines to this file")
     args = p.parse_args(argv)
-    seeds = list(range(args.seeds[0])) if len(args.seeds) == 1 else args.seeds
+    try:
+        seeds = seeds_from_tokens(args.seeds)
+    except argparse.ArgumentTypeError as exc:
+        p.error(str(exc))
     out = open(args.out, "a") if args.out else None  # noqa: SIM115
 
     def emit(line):

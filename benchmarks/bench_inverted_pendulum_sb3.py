@@ -39,6 +39,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_inverted_pendulum import ENV_ID, evaluate, make_env  # noqa: E402
 
+from pilco_agent.cli import seeds_from_tokens  # noqa: E402
+
 #: environment steps at which every agent is evaluated
 GRID = (100, 200, 300, 400, 500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000, 5000,
         6000, 8000, 10000, 12500, 15000, 20000)
@@ -194,8 +196,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--agents", default="sac,td3,tqc,crossq",
                    help=f"comma-separated, from {sorted(SETTINGS)}")
-    p.add_argument("--seeds", type=int, nargs="+", default=[10],
-                   help="N (seeds 0..N-1) or a list of seeds")
+    p.add_argument("--seeds", nargs="+", default=["10"],
+                   help="N (seeds 0..N-1), a range (7-9) or a list of seeds (0 3 4 or 0,3,4)")
     p.add_argument("--budget", type=int, default=10_000, help="environment steps per run")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--threshold", type=float, default=950.0)
@@ -226,7 +228,10 @@ def main(argv=None) -> int:
         p.error(f"unknown agents {unknown}; choose from {sorted(SETTINGS)}")
     if args.budget < GRID[0]:
         p.error(f"--budget must be at least {GRID[0]} steps")
-    seeds = list(range(args.seeds[0])) if len(args.seeds) == 1 else args.seeds
+    try:
+        seeds = seeds_from_tokens(args.seeds)
+    except argparse.ArgumentTypeError as exc:
+        p.error(str(exc))
     done = {(r["agent"], r["seed"]) for r in load(args.out)}
     for kind in kinds:
         for seed in seeds:

@@ -88,8 +88,8 @@ def _kv_json(text):
     return name.strip(), _json_arg(body, name)
 
 
-def _seeds(text):
-    """``5`` -> 0..4; ``3-7`` -> 3..7; ``0,4,9`` -> those."""
+def parse_seeds(text: str) -> list[int]:
+    """``5`` -> 0..4; ``3-7`` -> 3..7; ``0,4,9`` -> those (raises ``ArgumentTypeError``)."""
     try:
         if "," in text:
             return [int(s) for s in text.split(",") if s.strip()]
@@ -103,6 +103,18 @@ def _seeds(text):
     if n < 1:
         raise argparse.ArgumentTypeError(f"seeds count must be >= 1, got {n}")
     return list(range(n))
+
+
+def seeds_from_tokens(tokens: list[str]) -> list[int]:
+    """Seeds of a ``--seeds`` option with ``nargs="+"``: one token as :func:`parse_seeds`
+    reads it (``10`` -> 0..9, ``7-9``, ``0,4``), several tokens a list (``7 8 9``)."""
+    if len(tokens) == 1:
+        return parse_seeds(tokens[0])
+    try:
+        return [int(t) for t in tokens]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds: a count (5), a range (3-7), a list (0,4,9) "
+                                         f"or several seeds (0 4 9); got {tokens!r}") from None
 
 
 def _positive(text):
@@ -199,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", default="pilco-gp,sac,td3,ppo",
                    help=f"comma-separated kinds from {', '.join(AGENT_KINDS)} "
                         f"(default pilco-gp,sac,td3,ppo)")
-    p.add_argument("--seeds", type=_seeds, default=list(range(3)),
+    p.add_argument("--seeds", type=parse_seeds, default=list(range(3)),
                    help="a count (5 = seeds 0-4), a range (3-7) or a list (0,4,9); default 3")
     _add_env(p)
     p.add_argument("--budget", type=_positive, default=440,

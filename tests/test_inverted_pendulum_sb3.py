@@ -101,3 +101,17 @@ def test_every_agent_builds_with_the_harness_class():
         agent = ipsb3.build(kind, ipsb3.make_env(), 0)
         assert agent.learning_starts == 100
     assert ipsb3.build("sac-hur", ipsb3.make_env(), 0).gradient_steps == 20
+
+
+def test_seeds_take_a_count_a_range_or_a_list(tmp_path, monkeypatch):
+    ran = []
+    monkeypatch.setattr(ipsb3, "run", lambda kind, seed, *a: ran.append(seed)
+                        or _rec(kind, seed, 700))
+    for tokens, expected in ((["2"], [0, 1]), (["9-9"], [9]), (["7-8"], [7, 8]),
+                             (["3", "5"], [3, 5]), (["4,6"], [4, 6])):
+        ran.clear()
+        out = tmp_path / f"{len(expected)}-{expected[0]}.jsonl"
+        ipsb3.main(["--agents", "sac", "--seeds", *tokens, "--out", str(out)])
+        assert ran == expected, tokens
+    with pytest.raises(SystemExit):
+        ipsb3.main(["--agents", "sac", "--seeds", "a", "b", "--out", str(tmp_path / "x.jsonl")])
