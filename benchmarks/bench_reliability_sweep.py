@@ -26,11 +26,18 @@ interpreter is counted, not fatal to the sweep). Per run it records:
 * the checkpoint: the last ``checkpoint.zip`` loads and holds the run's data and policy.
 
 Prints one line per run and a summary (counts, totals, runs affected, median wall clock).
+With ``--out`` every finished run is appended at once and a rerun skips the runs already there
+(same system, model, seed and settings), so a long sweep can run in parts; a lock refuses a
+second sweep on the same file. ``--summarise RECORDS`` prints the summary of record files
+(``.jsonl`` or ``.jsonl.gz``) without running anything.
 """
 import argparse
+import contextlib
+import gzip
 import json
 import logging
 import os
+import sys
 import tempfile
 import time
 import traceback
@@ -111,7 +118,65 @@ def run_one(seed, dynamics, dynamics_kwargs, agent_kwargs, iterations,
     return out
 
 
-def main():
+def run_settings(args, dynamics_kwargs) -> dict:
+    """The settings a record was made with; a record is reused only with the same settings."""
+    return {"iterations": args.iterations, "horizon": args.horizon,
+            "opt_max_iter": args.opt_max_iter, "n_basis": args.n_basis,
+            "dynamics_kwargs": dynamics_kwargs}
+
+
+def record_key(record) -> tuple:
+    """``(env, dynamics, seed, settings)`` of a record (JSON of the settings, keys sorted)."""
+    return (record["env"], record["dynamics"], record["seed"],
+            json.dumps(record.get("settings"), sort_keys=True))
+
+
+def load_records(paths) -> list[dict]:
+    """JSON lines of one or more record files (``.gz`` read as gzip). A malformed line is an
+    error naming the file and line (a half-written last line of a killed sweep is skipped with
+    a warning: that run is simply run again)."""
+    records = []
+    for path in paths:
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            continue
+        opener = gzip.open if path.endswith(".gz") else open
+        with opener(path, "rt") as fh:
+            lines = fh.read().split("\n")
+        for i, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                if i == len(lines) or (i == len(lines) - 1 and not lines[-1]):
+                    print(f"warning: {path}: line {i} is cut off (a killed sweep?); "
+                          f"its run is run again", file=sys.stderr)
+                    continue
+                raise ValueError(f"{path}: line {i} is not a JSON record") from None
+    return records
+
+
+def drop_cut_tail(path) -> None:
+    """Cut a last line without its newline (a sweep killed mid-write) off ``path``, so that the
+    next record starts on a line of its own."""
+    if not os.path.exists(path):
+        return
+    with open(path, "rb+") as fh:
+        data = fh.read()
+        if data and not data.endswith(b"\n"):
+            fh.truncate(data.rfind(b"\n") + 1)
+
+
+def pending(jobs, settings_of, records) -> list:
+    """The ``(env, dynamics, kwargs, seed)`` jobs without a record of the same settings."""
+    done = {record_key(r) for r in records}
+    return [j for j in jobs
+            if record_key({"env": j[0], "dynamics": j[1], "seed": j[3],
+                           "settings": settings_of(j[2])}) not in done]
+
+
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=100)
     p.add_argument("--first-seed", type=int, default=0)
@@ -125,8 +190,21 @@ def main():
     p.add_argument("--dynamics-kwargs", default=None,
                    help="JSON model keywords (default: MODEL_KWARGS of the model)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (the machine is shared)")
-    p.add_argument("--out", default=None, help="append one JSON line per run here")
-    args = p.parse_args()
+    p.add_argument("--out", default=None,
+                   help="append one JSON line per run here; runs already in it (same env, "
+                        "model, seed and settings) are skipped, so a sweep resumes")
+    p.add_argument("--summarise", nargs="+", default=None, metavar="RECORDS",
+                   help="run nothing: print the summary of these record files (.gz allowed)")
+    args = p.parse_args(argv)
+    if args.summarise is not None:
+        missing = [f for f in args.summarise if not os.path.exists(f)]
+        if missing:
+            p.error(f"no such records file: {', '.join(missing)}")
+        records = load_records(args.summarise)
+        if not records:
+            p.error("no records in " + ", ".join(args.summarise))
+        print_summary(records)
+        return 0
     models = list(MODEL_KWARGS) if args.dynamics == "all" else args.dynamics.split(",")
     if args.env == "all":
         import pilco_agent  # noqa: F401
@@ -141,13 +219,34 @@ def main():
                     else MODEL_KWARGS.get(d, {})), s) for e in envs for d in models for s in seeds]
     print(f"reliability sweep: {args.seeds} seeds x {models} x {envs}, {agent_kw}, "
           f"{args.iterations} iterations, {args.jobs} job(s)")
+    lock = contextlib.nullcontext()
+    if args.out:
+        from pilco_agent.harness.experiment import SweepLock
+        lock = SweepLock(args.out)
+    with lock:
+        earlier = load_records([args.out]) if args.out else []
+        if args.out:
+            drop_cut_tail(args.out)
+        todo = pending(jobs, lambda kw: run_settings(args, kw), earlier)
+        if len(todo) < len(jobs):
+            print(f"{len(jobs) - len(todo)} of {len(jobs)} runs already in {args.out}: skipped")
+        results = run_jobs(todo, agent_kw, args)
+    planned = {record_key({"env": e, "dynamics": d, "seed": s, "settings": run_settings(args, kw)})
+               for e, d, kw, s in jobs}
+    print_summary([r for r in earlier + results if record_key(r) in planned])
+    return 0
+
+
+def run_jobs(jobs, agent_kw, args) -> list[dict]:
+    """Run the jobs in ``args.jobs`` fresh processes; print and append each record at once."""
     results = []
-    t0 = time.perf_counter()
+    if not jobs:
+        return results
     with ProcessPoolExecutor(max_workers=args.jobs, max_tasks_per_child=1) as pool:
-        futures = {pool.submit(run_one, s, d, kw, agent_kw, args.iterations, e): (e, d, s)
+        futures = {pool.submit(run_one, s, d, kw, agent_kw, args.iterations, e): (e, d, kw, s)
                    for e, d, kw, s in jobs}
         for fut in as_completed(futures):
-            env_id, dyn, seed = futures[fut]
+            env_id, dyn, kw, seed = futures[fut]
             try:
                 r = fut.result()
             except BrokenProcessPool as exc:     # the interpreter itself died
@@ -156,27 +255,36 @@ def main():
                      "iterations_done": 0, "jitter_final": 0, "jitter_during_fit": 0,
                      "jitter_warnings_logged": 0, "nan_backoffs": 0, "wall_clock_s": float("nan"),
                      "checkpoint_ok": None, "successes": []}
+            r["settings"] = run_settings(args, kw)
             results.append(r)
-            status = "CRASH " + r["crash"][:90] if r["crash"] else "ok"
-            print(f"{r['env']} {r['dynamics']} seed {r['seed']:3d}: {status}"
-                  f"{' NaN' if r['nan'] else ''}  iters {r['iterations_done']}  "
-                  f"jitter fit/final/logged {r['jitter_during_fit']}/{r['jitter_final']}/"
-                  f"{r['jitter_warnings_logged']}  backoffs {r['nan_backoffs']}  "
-                  f"checkpoint {r['checkpoint_ok']}  {r['wall_clock_s']:.1f} s", flush=True)
+            print(run_line(r), flush=True)
             if args.out:
                 with open(args.out, "a") as fh:
                     fh.write(json.dumps(r) + "\n")
-    print(f"\n{len(results)} runs in {time.perf_counter() - t0:.0f} s")
-    for e in envs:
-        for d in models:
-            part = [r for r in results if r["env"] == e and r["dynamics"] == d]
-            print(f"{e} {d}: {len(part)} runs, ended by an error "
-                  f"{sum(bool(r['crash']) for r in part)}, NaN {sum(r['nan'] for r in part)}")
-    summary(results, t0)
+    return results
 
 
-def summary(results, t0):
+def run_line(r) -> str:
+    status = "CRASH " + r["crash"][:90] if r["crash"] else "ok"
+    return (f"{r['env']} {r['dynamics']} seed {r['seed']:3d}: {status}"
+            f"{' NaN' if r['nan'] else ''}  iters {r['iterations_done']}  "
+            f"jitter fit/final/logged {r['jitter_during_fit']}/{r['jitter_final']}/"
+            f"{r['jitter_warnings_logged']}  backoffs {r['nan_backoffs']}  "
+            f"checkpoint {r['checkpoint_ok']}  {r['wall_clock_s']:.1f} s")
+
+
+def print_summary(results):
+    """Per (system, model) pair: runs, runs ended by an error, runs with NaN; then the totals
+    over all runs (crash kinds, checkpoint failures, jitter and back-off counts)."""
     n = len(results)
+    pairs = sorted({(r["env"], r["dynamics"]) for r in results})
+    print()
+    for e, d in pairs:
+        part = [r for r in results if (r["env"], r["dynamics"]) == (e, d)]
+        seeds = sorted(r["seed"] for r in part)
+        print(f"{e} {d}: {len(part)} runs (seeds {seeds[0]}-{seeds[-1]}), ended by an error "
+              f"{sum(bool(r['crash']) for r in part)}, NaN {sum(r['nan'] for r in part)}, "
+              f"median run {np.nanmedian([r['wall_clock_s'] for r in part]):.1f} s")
     crashes = [r for r in results if r["crash"]]
     kinds = {}
     for r in crashes:
@@ -186,8 +294,7 @@ def summary(results, t0):
     def tot(key):
         return sum(r[key] for r in results), sum(r[key] > 0 for r in results)
 
-    print(f"\n{n} runs in {time.perf_counter() - t0:.0f} s (median run "
-          f"{np.nanmedian([r['wall_clock_s'] for r in results]):.1f} s)")
+    print(f"\n{n} runs (median run {np.nanmedian([r['wall_clock_s'] for r in results]):.1f} s)")
     print(f"crashes: {len(crashes)} {kinds if kinds else ''}")
     print(f"runs with NaN: {sum(r['nan'] for r in results)}")
     print(f"checkpoint round trip failures: "
@@ -203,4 +310,4 @@ def summary(results, t0):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

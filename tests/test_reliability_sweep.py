@@ -1,0 +1,106 @@
+"""benchmarks/bench_reliability_sweep.py: a sweep resumes from its records (same settings
+only), survives a record cut off by a kill, refuses a second sweep on its file, and prints the
+summary of committed records."""
+import gzip
+import json
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import bench_reliability_sweep as sweep  # noqa: E402
+
+SETTINGS = {"iterations": 3, "horizon": 20, "opt_max_iter": 20, "n_basis": 10,
+            "dynamics_kwargs": {"epochs": 50}}
+
+
+def _rec(seed, dynamics="pbp-full", crash=None, nan=False, settings=SETTINGS):
+    return {"seed": seed, "env": "pilco/PendulumODE-v0", "dynamics": dynamics, "crash": crash,
+            "nan": nan, "checkpoint_ok": crash is None, "iterations_done": 3, "jitter_final": 0,
+            "jitter_during_fit": 0, "jitter_warnings_logged": 0, "nan_backoffs": 1,
+            "successes": [False] * 3, "wall_clock_s": 10.0 + seed, "settings": settings}
+
+
+def test_pending_skips_only_runs_with_the_same_settings():
+    jobs = [("pilco/PendulumODE-v0", "pbp-full", {"epochs": 50}, s) for s in range(3)]
+    other = dict(SETTINGS, iterations=10)
+    records = [_rec(0), _rec(1, settings=other), _rec(2, dynamics="gp")]
+    todo = sweep.pending(jobs, lambda kw: dict(SETTINGS, dynamics_kwargs=kw), records)
+    assert [j[3] for j in todo] == [1, 2]
+
+
+def test_a_record_cut_off_by_a_kill_is_run_again_and_the_file_repaired(tmp_path, capsys):
+    out = tmp_path / "r.jsonl"
+    out.write_text(json.dumps(_rec(0)) + "\n" + json.dumps(_rec(1))[:40])
+    assert [r["seed"] for r in sweep.load_records([out])] == [0]
+    assert "cut off" in capsys.readouterr().err
+    sweep.drop_cut_tail(out)
+    assert out.read_text() == json.dumps(_rec(0)) + "\n"
+
+
+def test_a_malformed_line_inside_the_file_is_an_error_naming_it(tmp_path):
+    out = tmp_path / "r.jsonl"
+    out.write_text(json.dumps(_rec(0)) + "\n{not json\n" + json.dumps(_rec(1)) + "\n")
+    with pytest.raises(ValueError, match=r"r\.jsonl: line 2"):
+        sweep.load_records([out])
+
+
+def test_summarise_counts_errors_and_nan_per_model(tmp_path, capsys):
+    path = tmp_path / "r.jsonl.gz"
+    recs = [_rec(0), _rec(1, crash="CovarianceError: not PSD"), _rec(2, nan=True),
+            _rec(0, dynamics="gp")]
+    with gzip.open(path, "wt") as fh:
+        fh.write("".join(json.dumps(r) + "\n" for r in recs))
+    assert sweep.main(["--summarise", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert ("pilco/PendulumODE-v0 pbp-full: 3 runs (seeds 0-2), ended by an error 1, NaN 1, "
+            "median run 11.0 s") in out
+    assert "pilco/PendulumODE-v0 gp: 1 runs (seeds 0-0), ended by an error 0, NaN 0" in out
+    assert "crashes: 1 {'CovarianceError': 1}" in out
+    assert "optimiser NaN back-offs: 4 in total, in 4/4 runs" in out
+
+
+def test_summarise_refuses_a_missing_file(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        sweep.main(["--summarise", str(tmp_path / "none.jsonl")])
+    assert "no such records file" in capsys.readouterr().err
+
+
+def test_a_second_sweep_on_the_same_file_is_refused(tmp_path):
+    out = tmp_path / "r.jsonl"
+    (tmp_path / "r.jsonl.lock").write_text(f"{os.getpid()}\n")   # a live sweep holds it
+    with pytest.raises(RuntimeError, match="another sweep"):
+        sweep.main(["--seeds", "1", "--out", str(out)])
+    assert not out.exists()
+
+
+def test_a_finished_sweep_reruns_nothing(tmp_path, capsys):
+    out = tmp_path / "r.jsonl"
+    settings = {"iterations": 3, "horizon": 20, "opt_max_iter": 20, "n_basis": 10,
+                "dynamics_kwargs": sweep.MODEL_KWARGS["gp"]}
+    out.write_text("".join(json.dumps(_rec(s, dynamics="gp", settings=settings)) + "\n"
+                           for s in range(2)))
+    assert sweep.main(["--seeds", "2", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "2 of 2 runs already in" in printed
+    assert "pilco/PendulumODE-v0 gp: 2 runs (seeds 0-1), ended by an error 0" in printed
+    assert len(out.read_text().splitlines()) == 2
+    assert not (tmp_path / "r.jsonl.lock").exists()
+
+
+@pytest.mark.slow
+def test_one_real_run_is_recorded_with_its_settings_and_not_rerun(tmp_path, capsys):
+    out = tmp_path / "r.jsonl"
+    argv = ["--seeds", "1", "--iterations", "1", "--horizon", "5", "--opt-max-iter", "2",
+            "--n-basis", "3", "--out", str(out)]
+    assert sweep.main(argv) == 0
+    (r,) = sweep.load_records([out])
+    assert r["crash"] is None and not r["nan"] and r["checkpoint_ok"] is True
+    assert r["settings"]["iterations"] == 1 and r["iterations_done"] == 1
+    assert sweep.main(argv) == 0
+    assert "1 of 1 runs already in" in capsys.readouterr().out
+    assert len(sweep.load_records([out])) == 1
