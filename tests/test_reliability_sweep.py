@@ -104,3 +104,19 @@ def test_one_real_run_is_recorded_with_its_settings_and_not_rerun(tmp_path, caps
     assert sweep.main(argv) == 0
     assert "1 of 1 runs already in" in capsys.readouterr().out
     assert len(sweep.load_records([out])) == 1
+
+
+def test_committed_summary_is_recomputed_from_the_committed_records(capsys):
+    """benchmarks/results/reliability_s16/summary.txt (the README's reliability figures) is the
+    --summarise output of the record files next to it."""
+    folder = ROOT / "benchmarks" / "results" / "reliability_s16"
+    files = sorted(str(f) for f in folder.glob("*.jsonl.gz"))
+    assert files, "no committed reliability records"
+    assert sweep.main(["--summarise", *files]) == 0
+    printed = capsys.readouterr().out
+    committed = (folder / "summary.txt").read_text()
+    body = "".join(line for line in committed.splitlines(keepends=True)
+                   if not line.startswith("#"))
+    assert printed == body
+    records = sweep.load_records(files)
+    assert not any(r["crash"] or r["nan"] for r in records)
