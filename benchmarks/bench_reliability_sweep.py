@@ -11,7 +11,7 @@
 pbp-diagonal, cp; the pendulum and every id of ``pilco_agent.envs.ENV_IDS``); the summary is
 printed per (system, model) pair, then over all runs.
 
-Each seed runs ``PilcoAgent`` (RBF policy) on the pendulum for ``--iterations`` iterations with
+Each seed runs ``PilcoAgent`` (RBF policy) on the system for ``--iterations`` iterations with
 small budgets, checkpointing every iteration, in its own process (a hard crash of the
 interpreter is counted, not fatal to the sweep). Per run it records:
 
