@@ -23,6 +23,7 @@ interpreter is counted, not fatal to the sweep). Per run it records:
   and during the fit (``model_jitter_escalations_during_fit``) summed over iterations, and the
   number of jitter warnings logged by ``robust_cholesky`` anywhere in the run;
 * optimiser back-offs: ``opt_nan_backoffs`` summed over iterations;
+* ``sparse_fits``: iterations whose model was the sparse approximation (the sparse GP);
 * the checkpoint: the last ``checkpoint.zip`` loads and holds the run's data and policy.
 
 Prints one line per run and a summary (counts, totals, runs affected, median wall clock).
@@ -57,9 +58,12 @@ class _JitterCounter(logging.Handler):
             self.count += 1
 
 
-#: the models of issue 18's acceptance and their small-budget settings
+#: the models of issue 18's acceptance and their small-budget settings; the sparse GP with 30
+#: pseudo-inputs, so that the sparse approximation itself runs in these short runs (with its
+#: default 300 it is the exact GP until the data pass 300 points)
 MODEL_KWARGS = {"gp": {"n_restarts": 0, "max_iter": 100},
-                "sparse-gp": {"n_restarts": 0, "max_iter": 100, "max_iter_sparse": 20},
+                "sparse-gp": {"n_restarts": 0, "max_iter": 100, "max_iter_sparse": 20,
+                              "n_inducing": 30},
                 "pbp-full": {"epochs": 50}, "pbp-diagonal": {"epochs": 50},
                 "cp": {"n_restarts": 0, "max_iter": 100}}
 
@@ -111,6 +115,7 @@ def run_one(seed, dynamics, dynamics_kwargs, agent_kwargs, iterations,
                                      for r in hist)),
         "jitter_warnings_logged": counter.count,
         "nan_backoffs": int(sum(r.get("opt_nan_backoffs", 0) or 0 for r in hist)),
+        "sparse_fits": int(sum(bool(r.get("model_sparse")) for r in hist)),
         "successes": [r.get("success") for r in hist],
         "wall_clock_s": time.perf_counter() - t0,
     })
@@ -282,9 +287,12 @@ def print_summary(results):
     for e, d in pairs:
         part = [r for r in results if (r["env"], r["dynamics"]) == (e, d)]
         seeds = sorted(r["seed"] for r in part)
+        sparse = sum(r.get("sparse_fits", 0) for r in part)
         print(f"{e} {d}: {len(part)} runs (seeds {seeds[0]}-{seeds[-1]}), ended by an error "
               f"{sum(bool(r['crash']) for r in part)}, NaN {sum(r['nan'] for r in part)}, "
-              f"median run {np.nanmedian([r['wall_clock_s'] for r in part]):.1f} s")
+              f"median run {np.nanmedian([r['wall_clock_s'] for r in part]):.1f} s"
+              + (f", sparse fits {sparse} of {sum(r['iterations_done'] for r in part)}"
+                 if sparse else ""))
     crashes = [r for r in results if r["crash"]]
     kinds = {}
     for r in crashes:

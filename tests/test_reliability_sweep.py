@@ -64,6 +64,14 @@ def test_summarise_counts_errors_and_nan_per_model(tmp_path, capsys):
     assert "optimiser NaN back-offs: 4 in total, in 4/4 runs" in out
 
 
+def test_summarise_says_how_many_fits_were_sparse(tmp_path, capsys):
+    path = tmp_path / "r.jsonl"
+    path.write_text("".join(json.dumps(dict(_rec(s, dynamics="sparse-gp"), sparse_fits=s)) + "\n"
+                            for s in range(3)))
+    sweep.main(["--summarise", str(path)])
+    assert "median run 11.0 s, sparse fits 3 of 9" in capsys.readouterr().out
+
+
 def test_summarise_refuses_a_missing_file(tmp_path, capsys):
     with pytest.raises(SystemExit):
         sweep.main(["--summarise", str(tmp_path / "none.jsonl")])
