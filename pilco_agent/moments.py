@@ -86,28 +86,37 @@ def _trig_backward(terms, gEs, gEc, gCss=None, gCcc=None, gCsc=None):
     return gm, gS
 
 
-def _trig_covariances(terms, S):
-    """``(Css, Ccc, Csc)`` from :func:`_trig_terms` and ``S``, in the form without
-    cancellation: with ``e_i = exp(-S_ii / 2)``,
-    ``Css_ij = Ec_i Ec_j sinh(S_ij) + Es_i Es_j (cosh(S_ij) - 1)``,
-    ``Ccc_ij = Ec_i Ec_j (cosh(S_ij) - 1) + Es_i Es_j sinh(S_ij)``,
-    ``Csc_ij = Es_i Ec_j (cosh(S_ij) - 1) - Ec_i Es_j sinh(S_ij)``
-    (``cosh - 1 = 2 sinh^2(S/2)``), equal to ``1/2 (A -+ B) - Es Es^T`` and the like, whose
-    terms are 1e8 times the result for an angle variance of 1e-8 (session 9: the model inputs
-    of a nearly certain rollout lost definiteness, a cos variance of 7e-17 came out as 0)."""
-    Es, Ec = terms[4], terms[5]
-    sh = np.sinh(S)
-    ch1 = 2.0 * np.square(np.sinh(0.5 * S))
-    ss, cc, sc = np.outer(Es, Es), np.outer(Ec, Ec), np.outer(Es, Ec)
-    Css = cc * sh + ss * ch1
-    Ccc = cc * ch1 + ss * sh
-    Csc = sc * ch1 - sc.T * sh
+def _trig_covariances(m, S):
+    """``(Css, Ccc, Csc)`` [K, K] of ``sin a``, ``cos a`` for ``a ~ N(m [K], S [K, K])``, in a
+    form that neither cancels nor overflows. With ``e_i = exp(-S_ii / 2)``,
+    ``Css_ij = cos m_i cos m_j E_sh + sin m_i sin m_j E_ch``,
+    ``Ccc_ij = cos m_i cos m_j E_ch + sin m_i sin m_j E_sh``,
+    ``Csc_ij = sin m_i cos m_j E_ch - cos m_i sin m_j E_sh``, where
+    ``E_sh = e_i e_j sinh(S_ij)`` and ``E_ch = e_i e_j (cosh(S_ij) - 1)`` are evaluated as
+    ``sign(S_ij) exp(|S_ij| - a_ij) (1 - exp(-2 |S_ij|)) / 2`` and
+    ``exp(|S_ij| - a_ij) (1 - exp(-|S_ij|))^2 / 2`` (``a_ij = (S_ii + S_jj) / 2 >= |S_ij|``
+    for a PSD ``S``, so no exponent is positive; ``expm1`` keeps tiny ``S`` exact).
+    The textbook form ``1/2 (A -+ B) - Es Es^T`` cancels: its terms are 1e8 times the result
+    for an angle variance of 1e-8 (session 9: a nearly certain rollout's cos variance of 7e-17
+    came out as 0). Evaluating ``sinh(S_ij)`` itself overflows past ``S_ij ~ 710`` and gave
+    ``0 * inf = NaN`` for a diverging model's prediction (session 16: a PBP rollout with an
+    angle variance of 1.3e4 ended its run)."""
+    d = S.diagonal()
+    s = np.abs(S)
+    half_scale = 0.5 * np.exp(s - 0.5 * (d[:, None] + d[None, :]))
+    e_sh = np.sign(S) * half_scale * -np.expm1(-2.0 * s)
+    e_ch = half_scale * np.square(np.expm1(-s))
+    sn, cs = np.sin(m), np.cos(m)
+    ss, cc, sc = np.outer(sn, sn), np.outer(cs, cs), np.outer(sn, cs)
+    Css = cc * e_sh + ss * e_ch
+    Ccc = cc * e_ch + ss * e_sh
+    Csc = sc * e_ch - sc.T * e_sh
     return Css, Ccc, Csc
 
 
 def _trig_kernel(m, S, keep):
     terms = _trig_terms(m, S)
-    return (terms[4], terms[5], *_trig_covariances(terms, S)), terms
+    return (terms[4], terms[5], *_trig_covariances(m, S)), terms
 
 
 #: For ``a ~ N(m [K], S [K, K])``: means of ``sin a``, ``cos a`` and the covariances
@@ -147,7 +156,7 @@ def angle_features_forward(m, S, A):
     SA = S[ix]
     terms = _trig_terms(mA, SA)
     Es, Ec = terms[4], terms[5]
-    Css, Ccc, Csc = _trig_covariances(terms, SA)
+    Css, Ccc, Csc = _trig_covariances(mA, SA)
     SxA = S[:, A]                                   # Cov[x, x_A]   [D, K]
     Cx_sin = SxA * Ec[None, :]                      # Stein: E[d sin / da] = E[cos]
     Cx_cos = -SxA * Es[None, :]
@@ -256,7 +265,7 @@ def squash_forward(mu, S, C_in, u_max):
     ``[P, U]`` -> ``(M [U], V [U, U], Cov[x, u] [P, U], cache)``."""
     terms = _trig_terms(mu, S)
     Es = terms[4]
-    Css = _trig_covariances(terms, S)[0]
+    Css = _trig_covariances(mu, S)[0]
     M = u_max * Es
     uu = np.outer(u_max, u_max)
     V = Css * uu

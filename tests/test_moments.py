@@ -124,3 +124,57 @@ def test_trig_primitive_gradient_matches_autograd_on_the_plain_formulas():
         np.testing.assert_allclose(g_fast, g_ref, rtol=1e-10, atol=1e-12)
     for a, b in zip(_trig_second_moments(m, S), _trig_second_moments_reference(m, S), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("scale", [2e3, 1.3e4])
+def test_diverging_predictions_give_finite_moments_that_match_monte_carlo(scale):
+    """A diverging model's prediction (angle variances of 1e3-1e4, as a PBP rollout produced in
+    session 16): sinh(S_ij) overflows there, and the moments must still be the exact, finite
+    ones (sin and cos of a near-uniform angle: means ~0, variances ~1/2)."""
+    rng = np.random.default_rng(11)
+    m = np.array([9.9, 12.2, -3.0])
+    S = random_cov(rng, 3, scale)
+    with np.errstate(over="raise", invalid="raise"):
+        mz, Sz, Cxz = angle_features(m, S, [0, 1, 2])
+        M, V, C = squash_sin(m[:2], S[:2, :2], np.array([2.5, 1.0]))
+    for arr in (mz, Sz, Cxz, M, V, C):
+        assert np.all(np.isfinite(arr))
+    assert np.linalg.eigvalsh(Sz).min() > -1e-9 * scale
+    x = gaussian_samples(rng, m, S, N_MC)
+    z = angle_features_point(x, [0, 1, 2])
+    assert_mean_close(z, mz, what="feature mean")
+    assert_cov_close(z, z, Sz, what="feature covariance")
+    a = x[:, :2]
+    u = np.array([2.5, 1.0]) * np.sin(a)
+    assert_mean_close(u, M)
+    assert_cov_close(u, u, V)
+
+
+@pytest.mark.parametrize("scale", [1e-8, 1e-2, 1.0, 50.0, 600.0])
+def test_trig_covariances_equal_the_plain_formulas_from_tiny_to_large_variances(scale):
+    """The cancellation- and overflow-free form against the textbook one: equal wherever the
+    textbook one is accurate (its absolute error is ~1e-16 of its terms, which are O(1))."""
+    from pilco_agent.moments import _trig_second_moments, _trig_second_moments_reference
+    rng = np.random.default_rng(12)
+    m = rng.normal(size=4) * 3
+    S = random_cov(rng, 4, scale)
+    for a, b in zip(_trig_second_moments(m, S), _trig_second_moments_reference(m, S),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-14)
+
+
+def test_gradient_at_a_diverging_prediction_is_finite_and_matches_the_plain_formulas():
+    from pilco_agent.moments import _trig_second_moments, _trig_second_moments_reference
+    rng = np.random.default_rng(13)
+    m = rng.normal(size=3)
+    S = random_cov(rng, 3, 2e3)
+    w = [rng.normal(size=s) for s in [(3,), (3,), (3, 3), (3, 3), (3, 3)]]
+
+    def scalar(fn):
+        return lambda m, S: sum(anp.sum(wi * oi) for wi, oi in zip(w, fn(m, S), strict=True))
+
+    for arg in (0, 1):
+        g_fast = autograd.grad(scalar(_trig_second_moments), arg)(m, S)
+        g_ref = autograd.grad(scalar(_trig_second_moments_reference), arg)(m, S)
+        assert np.all(np.isfinite(g_fast))
+        np.testing.assert_allclose(g_fast, g_ref, rtol=1e-9, atol=1e-14)
