@@ -114,10 +114,14 @@ def test_one_real_run_is_recorded_with_its_settings_and_not_rerun(tmp_path, caps
     assert len(sweep.load_records([out])) == 1
 
 
-def test_committed_summary_is_recomputed_from_the_committed_records(capsys):
-    """benchmarks/results/reliability_s16/summary.txt (the README's reliability figures) is the
-    --summarise output of the record files next to it."""
-    folder = ROOT / "benchmarks" / "results" / "reliability_s16"
+RECORDS = ROOT / "benchmarks" / "results" / "reliability_s16"
+
+
+@pytest.mark.parametrize("folder", [RECORDS, RECORDS / "before_trig_fix"],
+                         ids=["final", "before_trig_fix"])
+def test_committed_summary_is_recomputed_from_the_committed_records(folder, capsys):
+    """summary.txt of each record folder (the README's reliability figures) is the --summarise
+    output of the record files next to it."""
     files = sorted(str(f) for f in folder.glob("*.jsonl.gz"))
     assert files, "no committed reliability records"
     assert sweep.main(["--summarise", *files]) == 0
@@ -126,5 +130,16 @@ def test_committed_summary_is_recomputed_from_the_committed_records(capsys):
     body = "".join(line for line in committed.splitlines(keepends=True)
                    if not line.startswith("#"))
     assert printed == body
-    records = sweep.load_records(files)
+
+
+def test_no_committed_run_at_the_final_code_ended_on_an_error_or_nan():
+    records = sweep.load_records(sorted(RECORDS.glob("*.jsonl.gz")))
+    assert len(records) >= 100
     assert not any(r["crash"] or r["nan"] for r in records)
+
+
+def test_before_the_fix_two_pbp_runs_ended_on_the_trig_overflow():
+    records = sweep.load_records(sorted((RECORDS / "before_trig_fix").glob("*.jsonl.gz")))
+    crashed = [(r["dynamics"], r["seed"]) for r in records if r["crash"]]
+    assert crashed == [("pbp-full", 17), ("pbp-full", 21)]
+    assert all("Eigenvalues did not converge" in r["crash"] for r in records if r["crash"])
