@@ -108,11 +108,15 @@ def test_gradients_against_finite_differences():
     assert_grad_close(autograd.grad(scalar)(theta), central_fd(scalar, theta))
 
 
-def test_trig_primitive_gradient_matches_autograd_on_the_plain_formulas():
+@pytest.mark.parametrize(("scale", "rtol"), [(0.7, 1e-13), (2e3, 1e-9)],
+                         ids=["moderate", "diverging"])
+def test_trig_primitive_gradient_matches_autograd_on_the_plain_formulas(scale, rtol):
+    """Values and gradients of the fused primitive against the plain formulas, also at a
+    diverging prediction's variances (2e3, where sinh(S_ij) overflowed before session 16)."""
     from pilco_agent.moments import _trig_second_moments, _trig_second_moments_reference
     rng = np.random.default_rng(7)
     m = rng.normal(size=3)
-    S = random_cov(rng, 3, 0.7)
+    S = random_cov(rng, 3, scale)
     w = [rng.normal(size=s) for s in [(3,), (3,), (3, 3), (3, 3), (3, 3)]]
 
     def scalar(fn):
@@ -121,9 +125,10 @@ def test_trig_primitive_gradient_matches_autograd_on_the_plain_formulas():
     for arg in (0, 1):
         g_fast = autograd.grad(scalar(_trig_second_moments), arg)(m, S)
         g_ref = autograd.grad(scalar(_trig_second_moments_reference), arg)(m, S)
+        assert np.all(np.isfinite(g_fast))
         np.testing.assert_allclose(g_fast, g_ref, rtol=1e-10, atol=1e-12)
     for a, b in zip(_trig_second_moments(m, S), _trig_second_moments_reference(m, S), strict=False):
-        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-15)
 
 
 @pytest.mark.parametrize("scale", [2e3, 1.3e4])
@@ -161,20 +166,3 @@ def test_trig_covariances_equal_the_plain_formulas_from_tiny_to_large_variances(
     for a, b in zip(_trig_second_moments(m, S), _trig_second_moments_reference(m, S),
                     strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-14)
-
-
-def test_gradient_at_a_diverging_prediction_is_finite_and_matches_the_plain_formulas():
-    from pilco_agent.moments import _trig_second_moments, _trig_second_moments_reference
-    rng = np.random.default_rng(13)
-    m = rng.normal(size=3)
-    S = random_cov(rng, 3, 2e3)
-    w = [rng.normal(size=s) for s in [(3,), (3,), (3, 3), (3, 3), (3, 3)]]
-
-    def scalar(fn):
-        return lambda m, S: sum(anp.sum(wi * oi) for wi, oi in zip(w, fn(m, S), strict=True))
-
-    for arg in (0, 1):
-        g_fast = autograd.grad(scalar(_trig_second_moments), arg)(m, S)
-        g_ref = autograd.grad(scalar(_trig_second_moments_reference), arg)(m, S)
-        assert np.all(np.isfinite(g_fast))
-        np.testing.assert_allclose(g_fast, g_ref, rtol=1e-9, atol=1e-14)
