@@ -116,16 +116,15 @@ def main():
     key = json.dumps([a.env, a.dynamics, dkw, akw, a.iterations, a.stop_after_success],
                      sort_keys=True)
     done = {}
-    if os.path.exists(out):
-        for line in open(out):
-            r = json.loads(line)
-            # records written before --env existed are pendulum runs; iterations None
-            # (the task's) is recorded as the count the run used, so match on the request
-            if json.dumps([r.get("env", PENDULUM), r["dynamics"], r["dynamics_kwargs"],
-                           r["agent_kwargs"], r.get("iterations_requested", r["iterations"]),
-                           r.get("stop_after_success")],
-                          sort_keys=True) == key and "error" not in r:
-                done[r["seed"]] = r
+    from pilco_agent.harness.experiment import ResultStore, read_records
+    for r in read_records(out):
+        # records written before --env existed are pendulum runs; iterations None
+        # (the task's) is recorded as the count the run used, so match on the request
+        if json.dumps([r.get("env", PENDULUM), r["dynamics"], r["dynamics_kwargs"],
+                       r["agent_kwargs"], r.get("iterations_requested", r["iterations"]),
+                       r.get("stop_after_success")],
+                      sort_keys=True) == key and "error" not in r:
+            done[r["seed"]] = r
     seeds = [s for s in range(a.first_seed, a.first_seed + a.seeds) if s not in done]
     print(f"{len(done)} runs already in {out}; running seeds {seeds}", flush=True)
     results = list(done.values())
@@ -135,8 +134,7 @@ def main():
     for r in gen:
         r["stop_after_success"] = a.stop_after_success
         r["iterations_requested"] = a.iterations
-        with open(out, "a") as fh:
-            fh.write(json.dumps(r) + "\n")
+        ResultStore(out).append(r)
         results.append(r)
         if "error" in r:
             print(f"seed {r['seed']:3d}: FAILED {r['error']}", flush=True)

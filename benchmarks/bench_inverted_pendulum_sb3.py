@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_inverted_pendulum import ENV_ID, evaluate, make_env  # noqa: E402
 
 from pilco_agent.cli import seeds_from_tokens  # noqa: E402
+from pilco_agent.harness.experiment import read_records  # noqa: E402
 
 #: environment steps at which every agent is evaluated
 GRID = (100, 200, 300, 400, 500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000, 5000,
@@ -97,10 +98,7 @@ def _open(path: Path, mode: str):
 
 
 def load(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with _open(path, "r") as f:
-        return [json.loads(line) for line in f if line.strip()]
+    return read_records(path)
 
 
 def load_pilco(path: Path, threshold: float = 950.0) -> list[dict]:

@@ -34,7 +34,6 @@ second sweep on the same file. ``--summarise RECORDS`` prints the summary of rec
 """
 import argparse
 import contextlib
-import gzip
 import json
 import logging
 import os
@@ -137,40 +136,11 @@ def record_key(record) -> tuple:
 
 
 def load_records(paths) -> list[dict]:
-    """JSON lines of one or more record files (``.gz`` read as gzip). A malformed line is an
-    error naming the file and line (a half-written last line of a killed sweep is skipped with
-    a warning: that run is simply run again)."""
-    records = []
-    for path in paths:
-        path = os.fspath(path)
-        if not os.path.exists(path):
-            continue
-        opener = gzip.open if path.endswith(".gz") else open
-        with opener(path, "rt") as fh:
-            lines = fh.read().split("\n")
-        for i, line in enumerate(lines, 1):
-            if not line.strip():
-                continue
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
-                if i == len(lines) or (i == len(lines) - 1 and not lines[-1]):
-                    print(f"warning: {path}: line {i} is cut off (a killed sweep?); "
-                          f"its run is run again", file=sys.stderr)
-                    continue
-                raise ValueError(f"{path}: line {i} is not a JSON record") from None
-    return records
-
-
-def drop_cut_tail(path) -> None:
-    """Cut a last line without its newline (a sweep killed mid-write) off ``path``, so that the
-    next record starts on a line of its own."""
-    if not os.path.exists(path):
-        return
-    with open(path, "rb+") as fh:
-        data = fh.read()
-        if data and not data.endswith(b"\n"):
-            fh.truncate(data.rfind(b"\n") + 1)
+    """The records of one or more files (``.jsonl`` or ``.jsonl.gz``), read by the harness'
+    one reader (a line cut off by a kill is skipped with a warning, a corrupt line is an error
+    naming the file and line)."""
+    from pilco_agent.harness.experiment import read_records
+    return [r for path in paths for r in read_records(path)]
 
 
 def pending(jobs, settings_of, records) -> list:
@@ -231,6 +201,7 @@ def main(argv=None):
     with lock:
         earlier = load_records([args.out]) if args.out else []
         if args.out:
+            from pilco_agent.harness.experiment import drop_cut_tail
             drop_cut_tail(args.out)
         todo = pending(jobs, lambda kw: run_settings(args, kw), earlier)
         if len(todo) < len(jobs):

@@ -57,8 +57,8 @@ def record(seed: int, iterations: int, out: str) -> None:
 
 
 def report(path: str) -> None:
-    for line in open(path):
-        r = json.loads(line)
+    from pilco_agent.harness.experiment import read_records
+    for r in read_records(path):
         for trace in r["traces"]:
             if len(trace) < 30:           # a GP hyper-parameter fit
                 continue

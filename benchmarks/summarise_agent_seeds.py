@@ -15,20 +15,17 @@ that never succeeded, and the runs whose policy search backed off from a non-fin
 from __future__ import annotations
 
 import argparse
-import gzip
-import json
 import sys
 
 import numpy as np
 
+from pilco_agent.harness.experiment import read_records
 from pilco_agent.harness.metrics import bootstrap_ci, km_median_ci, km_quantiles
 
 
 def load(path: str) -> list[dict]:
     """The records of ``path`` (one JSON object per line), sorted by seed."""
-    opener = gzip.open if path.endswith(".gz") else open
-    with opener(path, "rt") as fh:
-        records = [json.loads(line) for line in fh if line.strip()]
+    records = read_records(path)
     if not records:
         raise ValueError(f"{path}: no records")
     return sorted(records, key=lambda r: r["seed"])

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import gzip
-import json
 import math
 import sys
 from pathlib import Path
@@ -278,8 +276,8 @@ def true_J(u: np.ndarray, x0, task: Task, w: np.ndarray) -> float:
 
 # ------------------------------------------------------------------ records
 def load_records(path: Path, agent: str):
-    with gzip.open(path, "rt") as fh:
-        return [r for r in map(json.loads, fh) if r["agent"] == agent]
+    from pilco_agent.harness.experiment import read_records
+    return [r for r in read_records(path) if r["agent"] == agent]
 
 
 def record_figures(recs) -> dict:
@@ -477,11 +475,11 @@ def main(argv=None):
     starts = eval_starts()
     Jst, _, _ = optimal_J(base, 40, starts, weights(40), base_vf)
     per_agent = {}
-    with gzip.open(args.records, "rt") as fh:
-        for r in map(json.loads, fh):
-            ev = r["evaluations"][-1]["episodes"] if r["evaluations"] else []
-            if len(ev) == len(starts):
-                per_agent.setdefault(r["agent"], []).append([e["J"] for e in ev])
+    from pilco_agent.harness.experiment import read_records
+    for r in read_records(args.records):
+        ev = r["evaluations"][-1]["episodes"] if r["evaluations"] else []
+        if len(ev) == len(starts):
+            per_agent.setdefault(r["agent"], []).append([e["J"] for e in ev])
     agents = [a for a in ("gp", "cp", "pbp-full", "pbp-diagonal", "sac", "td3") if a in per_agent]
     print(f"\nBase reading from the {len(starts)} start states of the final evaluation "
           f"(env seed 10000): J*(x0) against each agent's best episode over its runs\n")

@@ -1,5 +1,6 @@
 """The comparison harness: metrics against hand-computed episodes, every agent kind on tiny
 budgets, identical results serially / with joblib / on a Dask LocalCluster, resumable sweeps."""
+import gzip
 import json
 
 import gymnasium as gym
@@ -16,12 +17,14 @@ from pilco_agent.harness import (
     Experiment,
     ResultStore,
     aggregate,
+    drop_cut_tail,
     episode_metrics,
     evaluate_agent,
     evaluation_summary,
     interaction_ratio,
     learning_curve,
     make_env,
+    read_records,
     run_experiment,
     run_summary,
     run_task,
@@ -460,6 +463,41 @@ def test_bad_backend_and_missing_scheduler(tmp_path):
         run_experiment(exp, tmp_path / "r.jsonl", backend="mpi")
     with pytest.raises(ValueError, match="scheduler"):
         run_experiment(exp, tmp_path / "r.jsonl", backend="dask", progress=False)
+
+
+def test_read_records_skips_a_cut_off_last_line_and_reads_gzip(tmp_path, caplog):
+    recs = [{"key": "a", "x": 1}, {"key": "b", "x": [1.5, None]}]
+    text = "".join(json.dumps(r) + "\n" for r in recs)
+    plain, packed = tmp_path / "r.jsonl", tmp_path / "r.jsonl.gz"
+    plain.write_text(text + '{"key": "c", "x')              # killed while writing "c"
+    with gzip.open(packed, "wt") as fh:
+        fh.write(text)
+    assert read_records(plain) == recs and "line 3 is cut off" in caplog.text
+    assert read_records(packed) == recs
+    assert read_records(tmp_path / "missing.jsonl") == []
+    drop_cut_tail(plain)                                   # the next append starts a line
+    assert plain.read_text() == text
+    ResultStore(plain).append({"key": "c"})
+    assert [r["key"] for r in read_records(plain)] == ["a", "b", "c"]
+
+
+@pytest.mark.parametrize("content, problem", [
+    ('{"key": "a"}\n{not json\n{"key": "b"}\n', r"r\.jsonl: line 2 is not a JSON record"),
+    ('{"key": "a"}\n{"key": "b", "x\n', r"r\.jsonl: line 2 is not a JSON record"),
+])
+def test_read_records_refuses_a_corrupt_line_naming_file_and_line(tmp_path, content, problem):
+    """A bad line followed by a newline is not a cut-off write: the file is corrupt."""
+    path = tmp_path / "r.jsonl"
+    path.write_text(content)
+    with pytest.raises(ValueError, match=problem):
+        read_records(path)
+
+
+def test_read_records_refuses_a_corrupt_gzip_file(tmp_path):
+    path = tmp_path / "r.jsonl.gz"
+    path.write_bytes(b"\x1f\x8b\x08\x00not really gzip")
+    with pytest.raises(ValueError, match=r"r\.jsonl\.gz: not a readable records file"):
+        read_records(path)
 
 
 def test_a_failing_run_is_recorded_and_the_sweep_goes_on(tmp_path):

@@ -33,20 +33,12 @@ def test_pending_skips_only_runs_with_the_same_settings():
     assert [j[3] for j in todo] == [1, 2]
 
 
-def test_a_record_cut_off_by_a_kill_is_run_again_and_the_file_repaired(tmp_path, capsys):
+def test_the_sweep_reads_its_records_with_the_harness_reader(tmp_path, caplog):
+    """A record cut off by a kill is run again (read_records' own tests: tests/test_harness)."""
     out = tmp_path / "r.jsonl"
     out.write_text(json.dumps(_rec(0)) + "\n" + json.dumps(_rec(1))[:40])
-    assert [r["seed"] for r in sweep.load_records([out])] == [0]
-    assert "cut off" in capsys.readouterr().err
-    sweep.drop_cut_tail(out)
-    assert out.read_text() == json.dumps(_rec(0)) + "\n"
-
-
-def test_a_malformed_line_inside_the_file_is_an_error_naming_it(tmp_path):
-    out = tmp_path / "r.jsonl"
-    out.write_text(json.dumps(_rec(0)) + "\n{not json\n" + json.dumps(_rec(1)) + "\n")
-    with pytest.raises(ValueError, match=r"r\.jsonl: line 2"):
-        sweep.load_records([out])
+    assert [r["seed"] for r in sweep.load_records([out, tmp_path / "missing.jsonl"])] == [0]
+    assert "cut off" in caplog.text
 
 
 def test_summarise_counts_errors_and_nan_per_model(tmp_path, capsys):

@@ -1,12 +1,11 @@
 """The committed reproduction (``docs/reproduction/``) is recomputable: its tables are what
 :func:`pilco_agent.harness.reproduce.tables` makes of the committed raw records
 (``results.jsonl.gz``) with the commands of ``docs/reproduction/README.md``."""
-import gzip
-import json
 import os
 
 import pytest
 
+from pilco_agent.harness.experiment import read_records
 from pilco_agent.harness.reproduce import build_experiment, tables
 
 pytestmark = pytest.mark.slow          # ~30-60 s: the bootstrap intervals over 95 records
@@ -16,8 +15,7 @@ HERE = os.path.join(os.path.dirname(__file__), "..", "docs", "reproduction")
 
 @pytest.fixture(scope="module")
 def recomputed():
-    with gzip.open(os.path.join(HERE, "results.jsonl.gz"), "rt") as fh:
-        runs = [json.loads(line) for line in fh if line.strip()]
+    runs = read_records(os.path.join(HERE, "results.jsonl.gz"))
     # the last command of docs/reproduction/README.md (its experiment; the records' schedule)
     exp = build_experiment(trials=20, models="gp,pbp,cp", sb3="sac,td3,ppo", sb3_trials=5,
                            sb3_budget=20000, eval_every=1000)

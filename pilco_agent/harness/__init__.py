@@ -21,6 +21,8 @@ from pilco_agent.harness.experiment import (
                                         AgentSpec,
                                         Experiment,
                                         ResultStore,
+                                        drop_cut_tail,
+                                        read_records,
                                         run_experiment,
                                         run_task,
                                         strip_timing,
@@ -37,8 +39,9 @@ from pilco_agent.harness.metrics import (
 __all__ = [
     "AGENT_KINDS", "PILCO_KINDS", "SB3_HYPERPARAMS", "SB3_KINDS", "AgentSpec",
     "AngleFeatureObservation", "Experiment", "RawObservationInfo", "ResultStore", "aggregate",
-    "agent_kinds", "build_agent",
+    "agent_kinds", "build_agent", "drop_cut_tail",
     "episode_metrics", "evaluate_agent", "evaluation_summary", "interaction_ratio",
-    "learning_curve", "load_agent", "make_env", "run_experiment", "run_summary", "run_task",
+    "learning_curve", "load_agent", "make_env", "read_records", "run_experiment",
+    "run_summary", "run_task",
     "strip_timing",
 ]

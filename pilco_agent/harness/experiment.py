@@ -20,11 +20,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import gzip
 import hashlib
 import json
 import logging
 import os
 import time
+import zlib
 from collections.abc import Iterable
 
 from pilco_agent.agent.archive import pid_alive
@@ -259,30 +261,61 @@ def _guarded(learn, task, **kwargs):
     return None
 
 
+def read_records(path) -> list[dict]:
+    """The JSON records of ``path``, one per line (``.gz`` read as gzip); ``[]`` if it does not
+    exist.
+
+    A last line without its newline that is not JSON (a writer killed mid-line) is skipped with
+    a warning: its run is simply run again. Any other line that is not JSON is a
+    ``ValueError`` naming the file and the line (a corrupt file is not silently half-read)."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        return []
+    opener = gzip.open if path.endswith(".gz") else open
+    try:
+        with opener(path, "rt") as fh:
+            lines = fh.read().split("\n")
+    except (OSError, EOFError, UnicodeDecodeError, zlib.error) as exc:
+        raise ValueError(f"{path}: not a readable records file ({exc})") from exc
+    records = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if n == len(lines):     # no newline after it: cut off while being written
+                logger.warning("%s: line %d is cut off (a killed writer?); ignored, its run "
+                               "will be redone", path, n)
+                continue
+            raise ValueError(f"{path}: line {n} is not a JSON record (a corrupt file; delete "
+                             f"that line to redo its run)") from None
+    return records
+
+
+def drop_cut_tail(path) -> None:
+    """Cut a last line without its newline (a writer killed mid-line) off ``path``, so that the
+    next record starts on a line of its own and the file stays one record per line."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        return
+    with open(path, "rb+") as fh:
+        data = fh.read()
+        if data and not data.endswith(b"\n"):
+            fh.truncate(data.rfind(b"\n") + 1)
+
+
 class ResultStore:
     """A JSON-lines file of run records (one per line), appended and flushed run by run.
 
-    A truncated last line (a sweep killed while writing) is ignored when reading and the run is
-    redone."""
+    A line cut off by a killed sweep is ignored when reading (:func:`read_records`) and cut off
+    before the next append, and its run is redone."""
 
     def __init__(self, path):
         self.path = os.fspath(path)
 
     def read(self) -> list[dict]:
-        if not os.path.exists(self.path):
-            return []
-        runs = []
-        with open(self.path) as fh:
-            for n, line in enumerate(fh, 1):
-                line = line.strip()
-                if not line:
-                    continue
-                try:
-                    runs.append(json.loads(line))
-                except json.JSONDecodeError:
-                    logger.warning("%s line %d is not valid JSON (interrupted write?); "
-                                   "ignored, the run will be redone", self.path, n)
-        return runs
+        return read_records(self.path)
 
     def keys(self) -> set:
         return {r["key"] for r in self.read() if "key" in r}
@@ -292,12 +325,8 @@ class ResultStore:
         if folder:
             os.makedirs(folder, exist_ok=True)
         text = json.dumps(record, sort_keys=True)
-        with open(self.path, "a+") as fh:
-            fh.seek(0, os.SEEK_END)
-            if fh.tell() > 0:  # make sure a truncated last line does not swallow this record
-                fh.seek(fh.tell() - 1)
-                if fh.read(1) != "\n":
-                    fh.write("\n")
+        drop_cut_tail(self.path)
+        with open(self.path, "a") as fh:
             fh.write(text + "\n")
             fh.flush()
             os.fsync(fh.fileno())
