@@ -24,7 +24,8 @@ interpreter is counted, not fatal to the sweep). Per run it records:
   number of jitter warnings logged by ``robust_cholesky`` anywhere in the run;
 * optimiser back-offs: ``opt_nan_backoffs`` summed over iterations;
 * ``sparse_fits``: iterations whose model was the sparse approximation (the sparse GP);
-* the checkpoint: the last ``checkpoint.zip`` loads and holds the run's data and policy.
+* the checkpoint: the last ``checkpoint.zip`` loads and holds the run's data and policy;
+* ``platform``: library versions, BLAS and CPU (``harness.experiment.platform_info``).
 
 Prints one line per run and a summary (counts, totals, runs affected, median wall clock).
 With ``--out`` every finished run is appended at once and a rerun skips the runs already there
@@ -75,6 +76,7 @@ def run_one(seed, dynamics, dynamics_kwargs, agent_kwargs, iterations,
 
     import pilco_agent  # noqa: F401
     from pilco_agent import PilcoAgent
+    from pilco_agent.harness.experiment import platform_info
 
     log = logging.getLogger("pilco_agent")
     counter = _JitterCounter()
@@ -117,6 +119,7 @@ def run_one(seed, dynamics, dynamics_kwargs, agent_kwargs, iterations,
         "sparse_fits": int(sum(bool(r.get("model_sparse")) for r in hist)),
         "successes": [r.get("success") for r in hist],
         "wall_clock_s": time.perf_counter() - t0,
+        "platform": platform_info(),
     })
     log.removeHandler(counter)
     return out

@@ -306,6 +306,9 @@ def test_every_agent_kind_gives_well_formed_results(tiny_runs, kind):
     json.dumps(r)                                            # JSON-able as stored
     assert r["error"] is None
     assert r["agent"] == kind and r["seed"] == 0 and r["dt"] == pytest.approx(0.1)
+    # what the numbers may depend on beyond the task (round-off differs between platforms)
+    assert r["platform"]["numpy"] == np.__version__ and r["platform"]["pilco-agent"]
+    assert r["platform"]["blas"] and isinstance(r["platform"]["cpu"], str)
     evs = r["evaluations"]
     if kind.startswith("pilco"):
         assert r["timesteps"] == 20 and r["trials"] == 2     # 1 random + 1 policy trial

@@ -247,6 +247,7 @@ def _run_task(task: dict) -> dict:
     record["evaluations"] = schedule.evaluations
     record["wall_seconds"] = time.perf_counter() - t0
     record["seconds_eval"] = schedule.seconds_eval
+    record["platform"] = platform_info()
     return jsonable(record, fallback=str)
 
 
@@ -259,6 +260,35 @@ def _guarded(learn, task, **kwargs):
         logger.warning("run %s failed: %s: %s", task["key"], type(exc).__name__, exc)
         return f"{type(exc).__name__}: {exc}"
     return None
+
+
+def platform_info() -> dict:
+    """What a run's numbers may depend on beyond its task: the library and numerical package
+    versions, the BLAS library and the CPU model (round-off differs between them, and an
+    optimiser path, e.g. which trial points back off, can follow)."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    from threadpoolctl import threadpool_info
+
+    def installed(name):
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return None
+
+    blas = [f"{d.get('internal_api')} {d.get('version')} {d.get('architecture')}"
+            for d in threadpool_info() if d.get("user_api") == "blas"]
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((line.split(":", 1)[1].strip() for line in fh
+                        if line.startswith("model name")), "")
+    except OSError:
+        cpu = platform.processor()
+    return {"python": platform.python_version(),
+            **{name: installed(name) for name in ("pilco-agent", "numpy", "scipy", "autograd")},
+            "blas": blas, "cpu": cpu}
 
 
 def read_records(path) -> list[dict]:
