@@ -107,10 +107,11 @@ def test_one_real_run_is_recorded_with_its_settings_and_not_rerun(tmp_path, caps
 
 
 RECORDS = ROOT / "benchmarks" / "results" / "reliability_s16"
+SYSTEMS = ROOT / "benchmarks" / "results" / "reliability_s17"
 
 
-@pytest.mark.parametrize("folder", [RECORDS, RECORDS / "before_trig_fix"],
-                         ids=["final", "before_trig_fix"])
+@pytest.mark.parametrize("folder", [RECORDS, RECORDS / "before_trig_fix", SYSTEMS],
+                         ids=["final", "before_trig_fix", "systems_s17"])
 def test_committed_summary_is_recomputed_from_the_committed_records(folder, capsys):
     """summary.txt of each record folder (the README's reliability figures) is the --summarise
     output of the record files next to it."""
@@ -124,10 +125,13 @@ def test_committed_summary_is_recomputed_from_the_committed_records(folder, caps
     assert printed == body
 
 
-def test_no_committed_run_at_the_final_code_ended_on_an_error_or_nan():
-    records = sweep.load_records(sorted(RECORDS.glob("*.jsonl.gz")))
-    assert len(records) >= 100
+@pytest.mark.parametrize("folder, n_min", [(RECORDS, 500), (SYSTEMS, 100)],
+                         ids=["pendulum", "systems"])
+def test_no_committed_run_at_the_final_code_ended_on_an_error_or_nan(folder, n_min):
+    records = sweep.load_records(sorted(folder.glob("*.jsonl.gz")))
+    assert len(records) >= n_min
     assert not any(r["crash"] or r["nan"] for r in records)
+    assert all(r["checkpoint_ok"] for r in records)
 
 
 def test_before_the_fix_two_pbp_runs_ended_on_the_trig_overflow():
