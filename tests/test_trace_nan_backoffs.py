@@ -55,7 +55,6 @@ def test_summary_counts_events_runs_and_the_clipped_forward_pass():
     assert "median 30, min 10" in text and "{'y': 2, 'Z': 1}" in text
 
 
-@pytest.mark.skipif(not TRACE.exists(), reason="no committed trace yet")
 def test_committed_trace_summary_is_recomputed_from_its_records():
     runs = [r for path in sorted(TRACE.glob("*.jsonl.gz")) for r in read_records(path)]
     assert runs
@@ -64,3 +63,7 @@ def test_committed_trace_summary_is_recomputed_from_its_records():
     committed = (TRACE / "summary.txt").read_text()
     body = "\n".join(line for line in committed.splitlines() if not line.startswith("#"))
     assert body.strip() == tnb.summarise(runs).strip()
+    # the finding the README states: every event's point is finite once its log
+    # length-scales are clipped to +-log(1e3)
+    events = [e for r in runs for e in r["events"]]
+    assert len(events) == 32 and all(e["forward_log_ell_clipped"] == "finite" for e in events)
