@@ -24,6 +24,8 @@ interpreter is counted, not fatal to the sweep). Per run it records:
   number of jitter warnings logged by ``robust_cholesky`` anywhere in the run;
 * optimiser back-offs: ``opt_nan_backoffs`` summed over iterations;
 * ``sparse_fits``: iterations whose model was the sparse approximation (the sparse GP);
+* ``model_diverged``: iterations whose predicted trajectory for the searched policy was not
+  finite (the agent warns, keeps the policy and runs its trial);
 * the checkpoint: the last ``checkpoint.zip`` loads and holds the run's data and policy;
 * ``platform``: library versions, BLAS and CPU (``harness.experiment.platform_info``).
 
@@ -95,8 +97,10 @@ def run_one(seed, dynamics, dynamics_kwargs, agent_kwargs, iterations,
             out["traceback"] = traceback.format_exc(limit=6)
         hist = agent.history if agent is not None else []
         if agent is not None and out["crash"] is None:
+            # None: the model's prediction diverged (counted below) or the search never saw a
+            # finite value; NaN or inf would be a number that escaped
             values = [r[k] for r in hist for k in ("predicted_return", "opt_value",
-                                                   "trial_return")]
+                                                   "trial_return") if r.get(k) is not None]
             out["nan"] = not (np.all(np.isfinite(values))
                               and np.all(np.isfinite(agent.policy.get_params()))
                               and np.all(np.isfinite(agent.states)))
@@ -117,6 +121,7 @@ def run_one(seed, dynamics, dynamics_kwargs, agent_kwargs, iterations,
         "jitter_warnings_logged": counter.count,
         "nan_backoffs": int(sum(r.get("opt_nan_backoffs", 0) or 0 for r in hist)),
         "sparse_fits": int(sum(bool(r.get("model_sparse")) for r in hist)),
+        "model_diverged": int(sum(bool(r.get("model_diverged")) for r in hist)),
         "successes": [r.get("success") for r in hist],
         "wall_clock_s": time.perf_counter() - t0,
         "platform": platform_info(),
@@ -273,15 +278,17 @@ def print_summary(results):
         k = r["crash"].split(":")[0]
         kinds[k] = kinds.get(k, 0) + 1
 
-    def tot(key):
-        return sum(r[key] for r in results), sum(r[key] > 0 for r in results)
+    def tot(key):   # records made before a counter existed count 0
+        return (sum(r.get(key, 0) for r in results),
+                sum(r.get(key, 0) > 0 for r in results))
 
     print(f"\n{n} runs (median run {np.nanmedian([r['wall_clock_s'] for r in results]):.1f} s)")
     print(f"crashes: {len(crashes)} {kinds if kinds else ''}")
     print(f"runs with NaN: {sum(r['nan'] for r in results)}")
     print(f"checkpoint round trip failures: "
           f"{sum(r['checkpoint_ok'] is False for r in results)}")
-    for key, label in (("jitter_during_fit", "jitter escalations during fits"),
+    for key, label in (("model_diverged", "iterations whose model prediction diverged"),
+                       ("jitter_during_fit", "jitter escalations during fits"),
                        ("jitter_final", "jitter escalations of final factorisations"),
                        ("jitter_warnings_logged", "jitter warnings logged"),
                        ("nan_backoffs", "optimiser NaN back-offs")):

@@ -107,6 +107,40 @@ def test_env_error_in_a_random_trial_stores_nothing():
     assert agent.iteration == 1
 
 
+def test_a_model_whose_prediction_diverges_does_not_end_the_run(tmp_path, monkeypatch):
+    """The agent's predicted trajectory for the searched policy breaks down (a model fitted on
+    little data extrapolating without bound, as PBP-full on the double pendulum, session 17):
+    the iteration warns, keeps the policy the search returned, runs its trial, and says so in
+    its record; the next iteration and a checkpoint work as before."""
+    import pilco_agent.agent.agent as agent_mod
+    from pilco_agent.rollout import CovarianceError
+
+    agent = PilcoAgent("linear", gym.make("pilco/PendulumODE-v0"), seed=3, **TINY)
+    agent.learn(n_iterations=1)
+    n_before, real_rollout = len(agent.buffer), agent_mod.rollout
+
+    def diverging(*args, **kwargs):
+        raise CovarianceError(f"{kwargs.get('context')}: the GPModel rollout broke down at "
+                              f"step 5 (input mean contains NaN or inf)")
+
+    monkeypatch.setattr(agent_mod, "rollout", diverging)
+    with pytest.warns(RuntimeWarning, match=r"PILCO iteration 2: the GPModel rollout broke "
+                                            r"down at step 5.*gathers data"):
+        agent.learn(n_iterations=1, checkpoint_dir=tmp_path)
+    rec = agent.history[-1]
+    assert agent.iteration == 2 and len(agent.buffer) > n_before        # the trial was stored
+    assert rec["predicted_return"] is None and rec["predicted_trial_return"] is None
+    assert "step 5" in rec["model_diverged"] and np.isfinite(rec["trial_return"])
+    assert agent.last_trajectory is None and agent.J_prev is not None    # J_prev: iteration 1's
+    json.dumps(rec, allow_nan=False)                                     # a valid JSON record
+    saved = PilcoAgent.load(tmp_path / "checkpoint.zip")
+    assert saved.iteration == 2 and saved.history[-1]["model_diverged"] == rec["model_diverged"]
+    monkeypatch.setattr(agent_mod, "rollout", real_rollout)
+    agent.learn(n_iterations=1)
+    assert agent.history[-1]["model_diverged"] is None
+    assert np.isfinite(agent.history[-1]["predicted_return"])
+
+
 # ---------------------------------------------------------------------------- checkpoints
 def _temporaries(folder):
     return sorted(p for p in os.listdir(folder) if ".tmp-" in p)

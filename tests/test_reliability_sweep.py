@@ -110,8 +110,9 @@ RECORDS = ROOT / "benchmarks" / "results" / "reliability_s16"
 SYSTEMS = ROOT / "benchmarks" / "results" / "reliability_s17"
 
 
-@pytest.mark.parametrize("folder", [RECORDS, RECORDS / "before_trig_fix", SYSTEMS],
-                         ids=["final", "before_trig_fix", "systems_s17"])
+@pytest.mark.parametrize("folder", [RECORDS, RECORDS / "before_trig_fix", SYSTEMS,
+                                    SYSTEMS / "after_divergence_fix"],
+                         ids=["final", "before_trig_fix", "systems_s17", "systems_s17_rerun"])
 def test_committed_summary_is_recomputed_from_the_committed_records(folder, capsys):
     """summary.txt of each record folder (the README's reliability figures) is the --summarise
     output of the record files next to it."""
@@ -125,13 +126,27 @@ def test_committed_summary_is_recomputed_from_the_committed_records(folder, caps
     assert printed == body
 
 
-@pytest.mark.parametrize("folder, n_min", [(RECORDS, 500), (SYSTEMS, 100)],
-                         ids=["pendulum", "systems"])
-def test_no_committed_run_at_the_final_code_ended_on_an_error_or_nan(folder, n_min):
-    records = sweep.load_records(sorted(folder.glob("*.jsonl.gz")))
-    assert len(records) >= n_min
+def test_no_committed_run_at_the_final_code_ended_on_an_error_or_nan():
+    records = sweep.load_records(sorted(RECORDS.glob("*.jsonl.gz")))
+    assert len(records) >= 500
     assert not any(r["crash"] or r["nan"] for r in records)
     assert all(r["checkpoint_ok"] for r in records)
+
+
+def test_on_the_other_systems_one_run_ended_on_a_diverging_model_and_its_rerun_did_not():
+    """At 8bec6d9 PBP-full double pendulum seed 14 ended at iteration 3: its network's
+    prediction diverged (state variance 2e23) for every policy the search tried, and the
+    agent's own rollout of the kept policy raised. Rerun after the agent learned to go on
+    (it warns, keeps the policy, runs the trial): no error, the divergence recorded."""
+    records = sweep.load_records(sorted(SYSTEMS.glob("*.jsonl.gz")))
+    assert len(records) >= 100 and not any(r["nan"] for r in records)
+    crashed = [(r["env"], r["dynamics"], r["seed"]) for r in records if r["crash"]]
+    assert crashed == [("pilco/DoublePendulumSwingUp-v0", "pbp-full", 14)]
+    assert all(r["checkpoint_ok"] for r in records if not r["crash"])
+    (rerun,) = sweep.load_records(sorted((SYSTEMS / "after_divergence_fix").glob("*.gz")))
+    assert (rerun["env"], rerun["dynamics"], rerun["seed"]) == crashed[0]
+    assert rerun["crash"] is None and not rerun["nan"] and rerun["checkpoint_ok"]
+    assert rerun["iterations_done"] == 3 and rerun["model_diverged"] >= 1
 
 
 def test_before_the_fix_two_pbp_runs_ended_on_the_trig_overflow():

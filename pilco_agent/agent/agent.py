@@ -72,13 +72,18 @@ from pilco_agent.costs import Cost
 from pilco_agent.metrics import completion_time, is_success
 from pilco_agent.models.base import DynamicsModel
 from pilco_agent.policies import Policy, RBFPolicy
-from pilco_agent.rollout import StateLayout, optimize_policy, rollout
+from pilco_agent.rollout import CovarianceError, StateLayout, optimize_policy, rollout
 from pilco_agent.serialization import jsonable
 from pilco_agent.task import TaskSpec
 from pilco_agent.validation import as_count, as_float_array, check_mean_cov
 
 __all__ = ["AGENT_DEFAULT_KEYS", "CENTRE_POOL_SIZE", "PilcoAgent", "centre_pool",
            "dynamics_class"]
+
+def _finite_or_none(value) -> float | None:
+    """``float(value)``, or ``None`` for NaN or inf (a record stays valid JSON)."""
+    return float(value) if np.isfinite(value) else None
+
 
 #: points in the pool the RBF centres are drawn from
 CENTRE_POOL_SIZE = 1000
@@ -588,21 +593,23 @@ class PilcoAgent:
                           f"policy search {res.value:.4f} after {res.n_iterations} L-BFGS "
                           f"iterations ({res.message})")
         m_start, S_start = self.start_distribution()
-        traj = rollout(model, self.policy, self.cost, m_start, S_start, self.horizon, self.layout,
-                       context=f"PILCO iteration {self.iteration + 1}")
-        J = float(np.sum(traj.cost_mean))
+        traj, diverged = self._predicted_trajectory(model, m_start, S_start)
+        J = None if traj is None else float(np.sum(traj.cost_mean))
         planned_horizon = self.horizon
         # evaluation (thesis section 3.4)
         self.iteration += 1
         if s["evaluation"] == "fixed":
             done = fixed_length_done(self.iteration, s["n_iterations"])
         else:
-            done = dynamic_done(J, self.J_prev, s["eps_eval"])
+            done = J is not None and dynamic_done(J, self.J_prev, s["eps_eval"])
         extended = False
-        if s["horizon_extension"] > 0 and target_reached_early(traj.cost_mean):
+        if (traj is not None and s["horizon_extension"] > 0
+                and target_reached_early(traj.cost_mean)):
             new_h = extended_horizon(self.horizon, s["horizon_extension"], self.max_horizon)
             extended, self.horizon = new_h > self.horizon, new_h
-        self.J_prev, self.done = J, done
+        if J is not None:
+            self.J_prev = J
+        self.done = done
         # the trial with the new policy
         trial = self._run_trial(self.trial_length)
         t3 = time.perf_counter()
@@ -617,11 +624,15 @@ class PilcoAgent:
             "predicted_return": J,
             # the prediction over the steps the trial really ran (the planning horizon may be
             # longer), comparable with trial_return
-            "predicted_trial_return": float(np.sum(traj.cost_mean[:trial.steps])),
+            "predicted_trial_return": (None if traj is None
+                                       else float(np.sum(traj.cost_mean[:trial.steps]))),
+            # the model's prediction for the policy broke down (None: it did not)
+            "model_diverged": diverged,
             "trial_return": trial.cost_sum,
             "trial_env_steps": trial.env_steps, "trial_env_return": trial.env_return,
             "success": success, "completion_time": completed,
-            "opt_value": res.value, "opt_initial_value": res.initial_value,
+            "opt_value": _finite_or_none(res.value),
+            "opt_initial_value": _finite_or_none(res.initial_value),
             "opt_iterations": res.n_iterations, "opt_evaluations": res.n_evaluations,
             "opt_success": res.success, "opt_message": res.message,
             "opt_nan_backoffs": res.n_nan_backoffs, "opt_flat_iterations": res.n_flat_iterations,
@@ -638,6 +649,27 @@ class PilcoAgent:
                 record[f"model_{k}"] = v
         self.history.append(record)
         return record
+
+    def _predicted_trajectory(self, model, m_start, S_start):
+        """``(trajectory, None)``: the model's prediction for the current policy from the start
+        distribution; or ``(None, message)`` where that prediction is not finite or loses
+        definiteness (:class:`CovarianceError`).
+
+        That happens when a model fitted on little data extrapolates without bound (session
+        17: a PBP network on the double pendulum predicted a state variance of 2e23 after 12
+        steps, for every policy the search tried, so the search kept the policy). The
+        iteration goes on with the policy the search returned: its trial gathers data where
+        the model is wrong, which is what PILCO does next anyway. The message is logged as a
+        warning and kept in the iteration's record (``model_diverged``)."""
+        try:
+            with np.errstate(all="ignore"):   # a non-finite state is caught by the rollout
+                return rollout(model, self.policy, self.cost, m_start, S_start, self.horizon,
+                               self.layout, context=f"PILCO iteration {self.iteration + 1}"), None
+        except CovarianceError as exc:
+            warnings.warn(f"{exc}; the iteration goes on with the policy the search returned, "
+                          f"whose trial gathers data where the model diverges",
+                          RuntimeWarning, stacklevel=2)
+            return None, str(exc)
 
     def _success(self, trial: Trial) -> tuple[bool | None, float | None]:
         """``(success, completion time)`` of a trial by the task's measure (``None, None``
