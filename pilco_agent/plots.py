@@ -110,9 +110,12 @@ def plot_learning(history, path=None, title="PILCO learning"):
 
 def plot_agent_trial(agent, path=None):
     """The agent's last prediction against its last trial (after ``learn``)."""
+    rec = agent.history[-1] if agent.history else {}
+    if rec.get("model_diverged"):
+        raise ValueError(f"the last iteration's model prediction diverged, so there is no "
+                         f"prediction to plot against its trial ({rec['model_diverged']})")
     if agent.last_trajectory is None or agent.last_trial is None:
         raise ValueError("the agent has no learned trial to plot yet: call learn() first")
-    rec = agent.history[-1] if agent.history else {}
     title = (f"iteration {rec.get('iteration', '?')}: predicted J = "
              f"{rec.get('predicted_trial_return', rec.get('predicted_return', float('nan'))):.2f}"
              f", real J = "

@@ -133,6 +133,9 @@ def test_a_model_whose_prediction_diverges_does_not_end_the_run(tmp_path, monkey
     assert "step 5" in rec["model_diverged"] and np.isfinite(rec["trial_return"])
     assert agent.last_trajectory is None and agent.J_prev is not None    # J_prev: iteration 1's
     json.dumps(rec, allow_nan=False)                                     # a valid JSON record
+    from pilco_agent.plots import plot_agent_trial
+    with pytest.raises(ValueError, match="model prediction diverged.*step 5"):
+        plot_agent_trial(agent)
     saved = PilcoAgent.load(tmp_path / "checkpoint.zip")
     assert saved.iteration == 2 and saved.history[-1]["model_diverged"] == rec["model_diverged"]
     monkeypatch.setattr(agent_mod, "rollout", real_rollout)
