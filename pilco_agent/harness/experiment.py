@@ -277,8 +277,10 @@ def platform_info() -> dict:
         except PackageNotFoundError:
             return None
 
-    blas = [f"{d.get('internal_api')} {d.get('version')} {d.get('architecture')}"
-            for d in threadpool_info() if d.get("user_api") == "blas"]
+    # sorted: the order is the order the libraries were loaded in, which differs between a
+    # process and its workers
+    blas = sorted({f"{d.get('internal_api')} {d.get('version')} {d.get('architecture')}"
+                   for d in threadpool_info() if d.get("user_api") == "blas"})
     cpu = ""
     try:
         with open("/proc/cpuinfo") as fh:
