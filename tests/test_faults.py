@@ -121,7 +121,7 @@ def test_a_model_whose_prediction_diverges_does_not_end_the_run(tmp_path, monkey
 
     def diverging(*args, **kwargs):
         raise CovarianceError(f"{kwargs.get('context')}: the GPModel rollout broke down at "
-                              f"step 5 (input mean contains NaN or inf)")
+                              f"step 5 (input mean contains NaN or inf)", step=5)
 
     monkeypatch.setattr(agent_mod, "rollout", diverging)
     with pytest.warns(RuntimeWarning, match=r"PILCO iteration 2: the GPModel rollout broke "

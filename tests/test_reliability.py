@@ -222,8 +222,10 @@ def test_state_check_has_no_margin_and_the_noise_floor_keeps_states_above_it():
 
     V = np.linalg.qr(np.random.default_rng(0).normal(size=(2, 2)))[0]
     for lam in ([-1.78e-9, 1.11e-8], [-1e-4, 1.0]):
-        with pytest.raises(CovarianceError, match="step 56 has a covariance that is not positive"):
+        with pytest.raises(CovarianceError, match="step 56 has a covariance that is not "
+                                                  "positive") as info:
             check_state(56, np.zeros(2), V @ np.diag(lam) @ V.T, GPModel())
+        assert info.value.step == 56          # the agent raises at step 1, goes on after it
     check_state(56, np.zeros(2), V @ np.diag([0.0, 1.11e-8]) @ V.T, GPModel())
     a = PilcoAgent("linear", make_env(), seed=2, **TINY)
     a.learn(n_iterations=1)

@@ -660,12 +660,19 @@ class PilcoAgent:
         steps, for every policy the search tried, so the search kept the policy). The
         iteration goes on with the policy the search returned: its trial gathers data where
         the model is wrong, which is what PILCO does next anyway. The message is logged as a
-        warning and kept in the iteration's record (``model_diverged``)."""
+        warning and kept in the iteration's record (``model_diverged``).
+
+        A breakdown at the first step is raised instead: one step from the start distribution,
+        where the model has its data, cannot compound an extrapolation, so the model's own
+        moments are broken (e.g. a predictive covariance that is not PSD), which no trial
+        mends."""
         try:
             with np.errstate(all="ignore"):   # a non-finite state is caught by the rollout
                 return rollout(model, self.policy, self.cost, m_start, S_start, self.horizon,
                                self.layout, context=f"PILCO iteration {self.iteration + 1}"), None
         except CovarianceError as exc:
+            if exc.step is not None and exc.step <= 1:
+                raise
             warnings.warn(f"{exc}; the iteration goes on with the policy the search returned, "
                           f"whose trial gathers data where the model diverges",
                           RuntimeWarning, stacklevel=2)

@@ -381,7 +381,7 @@ class Engine:
                     f"{where} broke down at step {t + 1} ({exc}); it started from a predicted "
                     f"state with mean {np.asarray(m).tolist()} and largest variance "
                     f"{float(np.max(np.diag(S))):.3g}: the model's predictions diverge along "
-                    f"this trajectory") from exc
+                    f"this trajectory", step=t + 1) from exc
             if check is not None:
                 check(t + 1, m1, S1)
             fc_in, m, S = fc, m1, S1

@@ -12,7 +12,12 @@ from pilco_agent.validation import psd_within_roundoff
 class CovarianceError(np.linalg.LinAlgError):
     """A rollout's predicted state distribution is not finite or its covariance is not
     positive semi-definite beyond round-off
-    (:func:`~pilco_agent.validation.psd_within_roundoff`)."""
+    (:func:`~pilco_agent.validation.psd_within_roundoff`); ``step`` is the step (1-based) of
+    the first such state, ``None`` where unknown."""
+
+    def __init__(self, message: str, step: int | None = None):
+        super().__init__(message)
+        self.step = step
 
 
 def check_state(t: int, m, S, model, context: str = "") -> None:
@@ -28,13 +33,13 @@ def check_state(t: int, m, S, model, context: str = "") -> None:
                                                    f"predicted state at step {t}")
     if not (np.all(np.isfinite(m)) and np.all(np.isfinite(S))):
         raise CovarianceError(f"{where} is not finite (mean {np.asarray(m).tolist()}); the "
-                              f"model's moments broke down")
+                              f"model's moments broke down", step=t)
     lam = np.linalg.eigvalsh(0.5 * (S + np.transpose(S)))
     if not psd_within_roundoff(lam[0], lam[-1]):
         raise CovarianceError(f"{where} has a covariance that is not positive semi-definite "
                               f"(eigenvalues {lam[0]:.3g} ... {lam[-1]:.3g}); the model's "
                               f"predictive covariance is numerically broken (a larger noise "
-                              f"floor or jitter may help)")
+                              f"floor or jitter may help)", step=t)
 
 
 @dataclass(frozen=True)
