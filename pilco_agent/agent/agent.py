@@ -80,6 +80,7 @@ from pilco_agent.validation import as_count, as_float_array, check_mean_cov
 __all__ = ["AGENT_DEFAULT_KEYS", "CENTRE_POOL_SIZE", "PilcoAgent", "centre_pool",
            "dynamics_class"]
 
+
 def _finite_or_none(value) -> float | None:
     """``float(value)``, or ``None`` for NaN or inf (a record stays valid JSON)."""
     return float(value) if np.isfinite(value) else None
