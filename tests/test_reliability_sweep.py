@@ -134,12 +134,18 @@ def test_no_committed_run_at_the_final_code_ended_on_an_error_or_nan():
 
 
 def test_on_the_other_systems_one_run_ended_on_a_diverging_model_and_its_rerun_did_not():
-    """At 8bec6d9 PBP-full double pendulum seed 14 ended at iteration 3: its network's
+    """Of the 400 runs on the four systems one ended on an error. At 8bec6d9 PBP-full double
+    pendulum seed 14 ended at iteration 3: its network's
     prediction diverged (state variance 2e23) for every policy the search tried, and the
     agent's own rollout of the kept policy raised. Rerun after the agent learned to go on
     (it warns, keeps the policy, runs the trial): no error, the divergence recorded."""
     records = sweep.load_records(sorted(SYSTEMS.glob("*.jsonl.gz")))
-    assert len(records) >= 100 and not any(r["nan"] for r in records)
+    # 4 systems x 5 models x 20 seeds, each run once
+    assert len({sweep.record_key(r) for r in records}) == len(records) == 400
+    assert {r["env"].split("/")[1] for r in records} == {
+        "CartPoleSwingUp-v0", "DoublePendulumSwingUp-v0", "PendubotSwingUp-v0",
+        "CartDoublePendulumSwingUp-v0"}
+    assert not any(r["nan"] for r in records)
     crashed = [(r["env"], r["dynamics"], r["seed"]) for r in records if r["crash"]]
     assert crashed == [("pilco/DoublePendulumSwingUp-v0", "pbp-full", 14)]
     assert all(r["checkpoint_ok"] for r in records if not r["crash"])
