@@ -29,7 +29,6 @@ gone), so the trace counts its own runs and checks that every back-off the searc
 is one of its events.
 """
 import argparse
-import json
 import os
 import re
 import sys
@@ -46,9 +45,10 @@ ELL_CLIP = np.log(1e3)
 
 
 def rbf_block(policy, index: int) -> str:
-    """The RBF policy block of flat parameter ``index`` (``Z``, ``y`` or ``log_ell``)."""
-    N, P, U = policy.n_basis, policy.input_dim, policy.action_dim
-    return "Z" if index < N * P else ("y" if index < N * P + U * N else "log_ell")
+    """The RBF policy block of flat parameter ``index`` (``Z``, ``y`` or ``log_ell``), by the
+    policy's own layout (:meth:`RBFPolicy.unpack` of the indices)."""
+    Z, y, _ = policy.unpack(np.arange(policy.n_params))
+    return "Z" if index < Z.size else ("y" if index < Z.size + y.size else "log_ell")
 
 
 def trace_run(env_id, dynamics, seed, args) -> dict:
@@ -105,7 +105,7 @@ def trace_run(env_id, dynamics, seed, args) -> dict:
                 events.append({"iteration": agent.iteration + 1 if agent else None,
                                "kind": kind, "step_max": step, "x_max": float(abs(x[big])),
                                "x_max_block": rbf_block(policy, big),
-                               "log_ell_max": float(np.max(policy.unpack(x)[2])),
+                               "log_ell_max": float(np.max(log_ell)),
                                "forward": forward, "forward_log_ell_clipped": clipped})
             if raised is not None:
                 raise raised
@@ -188,6 +188,7 @@ def main(argv=None):
         print(summarise([r for path in args.summarise for r in read_records(path)]))
         return 0
     from pilco_agent.cli import parse_seeds
+    from pilco_agent.harness.experiment import ResultStore
     kinds, forwards = Counter(), Counter()
     for seed in parse_seeds(args.seeds):
         run = trace_run(args.env, args.dynamics, seed, args)
@@ -201,8 +202,7 @@ def main(argv=None):
             kinds[e["kind"]] += 1
             forwards[forward_kind(e["forward"])] += 1
         if args.out:
-            with open(args.out, "a") as fh:
-                fh.write(json.dumps(run) + "\n")
+            ResultStore(args.out).append(run)
     print("\nby kind:", dict(kinds))
     print("by forward pass:", dict(forwards))
     return 0
