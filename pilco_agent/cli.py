@@ -88,6 +88,22 @@ def _kv_json(text):
     return name.strip(), _json_arg(body, name)
 
 
+def _kv_positive(text):
+    """``name=N`` -> ``(name, N)`` with ``N`` a positive integer."""
+    name, sep, body = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"expected NAME=N, got {text!r}")
+    try:
+        value = int(body)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name.strip()}: expected a positive integer, got "
+                                         f"{body!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{name.strip()}: expected a positive integer, got "
+                                         f"{value}")
+    return name.strip(), value
+
+
 def parse_seeds(text: str) -> list[int]:
     """``5`` -> 0..4; ``3-7`` -> 3..7; ``0,4,9`` -> those (raises ``ArgumentTypeError``)."""
     try:
@@ -244,16 +260,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds per agent (default 3; the thesis: 100)")
     p.add_argument("--sb3-trials", type=_positive, default=None,
                    help="seeds per SB3 agent (default: --trials; SB3 runs take far longer)")
+    p.add_argument("--agent-trials", type=_kv_positive, action="append", default=[],
+                   metavar="NAME=N", help="seeds of one agent, repeatable, e.g. gp=100 (the "
+                                          "thesis' count) beside --trials 20 for the others")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="first seed of every agent (default 0); report on seeds no default "
+                        "was tuned on")
     p.add_argument("--out", default="runs/reproduce", help="output folder")
     p.add_argument("--models", default="gp,pbp,cp",
                    help=f"PILCO dynamics, comma-separated from {', '.join(model_names())} "
                         f"(pbp: both propagations); '' for none (default gp,pbp,cp)")
     p.add_argument("--sb3", default="sac,td3,ppo",
-                   help="SB3 baselines, comma-separated from sac,td3,ppo; '' for none")
+                   help=f"SB3 baselines, comma-separated from {','.join(SB3_KINDS)}; '' for "
+                        f"none (default sac,td3,ppo)")
     p.add_argument("--iterations", type=_positive, default=10,
                    help="PILCO learning iterations P (default 10, as in the thesis)")
     p.add_argument("--sb3-budget", type=_positive, default=20_000,
                    help="environment steps per SB3 run (default 20000 = 2000 s)")
+    p.add_argument("--agent-budget", type=_kv_positive, action="append", default=[],
+                   metavar="NAME=STEPS", help="environment steps of one SB3 agent, "
+                                              "repeatable, e.g. sac-hur=5000")
     p.add_argument("--pilco-kwargs", type=lambda s: _json_arg(s, "--pilco-kwargs"), default={},
                    help='PilcoAgent settings for every model, e.g. \'{"opt_max_iter": 30}\'')
     p.add_argument("--dynamics-kwargs", type=_kv_json, action="append", default=[],
@@ -428,7 +454,9 @@ def _cmd_reproduce(args) -> int:
                     pilco_kwargs=args.pilco_kwargs, dynamics_kwargs=dict(args.dynamics_kwargs),
                     sb3_kwargs=dict(args.sb3_kwargs), backend=args.backend, n_jobs=args.n_jobs,
                     scheduler=args.scheduler, grid={"n": args.grid}, eval_seed=args.eval_seed,
-                    sb3_trials=args.sb3_trials, report_only=args.report_only)
+                    sb3_trials=args.sb3_trials, report_only=args.report_only,
+                    first_seed=args.first_seed, agent_trials=dict(args.agent_trials),
+                    sb3_budgets=dict(args.agent_budget))
     print(f"wrote {len(out['files'])} files to {args.out}/ (report: "
           f"{os.path.join(args.out, 'report.md')})")
     return 0

@@ -41,6 +41,10 @@ def test_no_command_prints_help_and_bad_input_is_reported(capsys):
         main(["compare", "--seeds", "x"])
     assert "seeds" in capsys.readouterr().err
     assert main(["reproduce", "--models", "svm", "--out", "/tmp/never"]) == 2
+    assert main(["reproduce", "--agent-trials", "td3=4", "--sb3", "sac",
+                 "--out", "/tmp/never"]) == 2
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--agent-budget", "sac=0"])
     assert "unknown model" in capsys.readouterr().err
 
 

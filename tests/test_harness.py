@@ -532,6 +532,35 @@ def test_an_agent_can_have_its_own_seeds():
     assert counts == {"gp": 4, "sac": 2, "ppo": 2}
 
 
+def test_reproduction_seeds_counts_and_budgets_per_agent():
+    """Held-out seeds from ``first_seed``; one agent's own count (the thesis' 100 GP runs beside
+    20 of the others) and one SB3 agent's own budget; a name that is no agent of the
+    assessment, or a count that is not a positive integer, is an error naming it."""
+    from pilco_agent.harness.reproduce import build_experiment
+    exp = build_experiment(trials=3, models="gp,cp", sb3="sac,sac-hur", sb3_trials=2,
+                           first_seed=200, agent_trials={"gp": 5, "sac-hur": 1},
+                           sb3_budgets={"sac-hur": 500})
+    seeds, budgets = {}, {}
+    for t in exp.tasks():
+        seeds.setdefault(t["agent"], []).append(t["seed"])
+        budgets[t["agent"]] = t["budget"]
+    assert seeds == {"gp": [200, 201, 202, 203, 204], "cp": [200, 201, 202],
+                     "sac": [200, 201], "sac-hur": [200]}
+    assert budgets["sac"] == 20_000 and budgets["sac-hur"] == 500
+    keys = {t["agent"]: t["config_hash"] for t in exp.tasks()}
+    plain = {t["agent"]: t["config_hash"] for t in build_experiment(
+        trials=3, models="gp,cp", sb3="sac,sac-hur", first_seed=200).tasks()}
+    assert keys["sac"] == plain["sac"] and keys["sac-hur"] != plain["sac-hur"]  # budget in key
+    with pytest.raises(ValueError, match="'td3', which is not an agent"):
+        build_experiment(models="gp", sb3="sac", agent_trials={"td3": 10})
+    with pytest.raises(ValueError, match="'gp', which is not an agent"):
+        build_experiment(models="gp", sb3="sac", sb3_budgets={"gp": 10})   # PILCO: iterations
+    with pytest.raises(ValueError, match="seeds of 'gp' must be a positive integer"):
+        build_experiment(models="gp", sb3="", agent_trials={"gp": 0})
+    with pytest.raises(ValueError, match="first_seed"):
+        build_experiment(models="gp", sb3="", first_seed=-1)
+
+
 @pytest.mark.parametrize("kind", ["sac", "sac-hur", "td3", "ppo", "tqc", "crossq"])
 def test_sb3_kinds_build_train_save_and_load_as_their_algorithm(kind, tmp_path):
     """Every SB3 kind trains a few steps on the pendulum; its zip loads back as the algorithm

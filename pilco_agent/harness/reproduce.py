@@ -96,15 +96,48 @@ def snapshot_iterations(P: int) -> list[int]:
     return sorted({1, math.ceil(P / 2), int(P)})
 
 
+def _per_agent(values, what, labels, check) -> dict:
+    """``{label: value}`` overrides, checked: every label is an agent of the experiment."""
+    out = {}
+    for label, v in dict(values or {}).items():
+        if label not in labels:
+            raise ValueError(f"{what} names {label!r}, which is not an agent of this "
+                             f"assessment ({', '.join(labels)})")
+        out[label] = check(label, v)
+    return out
+
+
+def _positive_int(what):
+    def check(label, v):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{what} of {label!r} must be a positive integer, got {v!r}")
+        return int(v)
+    return check
+
+
 def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
                      sb3_budget=20_000, eval_every=None, eval_episodes=10, pilco_kwargs=None,
                      dynamics_kwargs=None, sb3_kwargs=None, first_seed=0, grid=None,
-                     eval_seed=10_000, sb3_trials=None):
+                     eval_seed=10_000, sb3_trials=None, agent_trials=None, sb3_budgets=None):
     """The :class:`Experiment` of :func:`reproduce` (see there for the arguments)."""
     dynamics_kwargs = dict(dynamics_kwargs or {})
     sb3_kwargs = dict(sb3_kwargs or {})
+    pilco_labels, sb3_labels = parse_models(models), parse_sb3(sb3)
+    if isinstance(first_seed, bool) or not isinstance(first_seed, (int, np.integer)) \
+            or first_seed < 0:
+        raise ValueError(f"first_seed must be a non-negative integer, got {first_seed!r}")
+    first_seed = int(first_seed)
+    counts = _per_agent(agent_trials, "agent_trials", pilco_labels + sb3_labels,
+                        _positive_int("the number of seeds"))
+    budgets = _per_agent(sb3_budgets, "sb3_budgets", sb3_labels,
+                         _positive_int("the SB3 budget"))
+
+    def seeds_of(label, default):
+        n = counts.get(label, default)
+        return None if n is None else range(first_seed, first_seed + int(n))
+
     agents = []
-    for label in parse_models(models):
+    for label in pilco_labels:
         kw = dict(pilco_kwargs or {})
         dk = dict(kw.pop("dynamics_kwargs", {}))
         for key in ("pbp", label):          # "pbp" settings apply to both propagations
@@ -113,12 +146,12 @@ def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations
         if dk:
             kw["dynamics_kwargs"] = dk
         agents.append(AgentSpec(PILCO_PREFIX + label, kw, n_iterations=int(iterations),
-                                name=label))
-    sb3_seeds = None if sb3_trials is None else range(first_seed, first_seed + int(sb3_trials))
-    for name in parse_sb3(sb3):
-        agents.append(AgentSpec(name, dict(sb3_kwargs.get(name, {})), budget=int(sb3_budget),
+                                name=label, seeds=seeds_of(label, None)))
+    for name in sb3_labels:
+        agents.append(AgentSpec(name, dict(sb3_kwargs.get(name, {})),
+                                budget=budgets.get(name, int(sb3_budget)),
                                 eval_every=None if eval_every is None else int(eval_every),
-                                seeds=sb3_seeds))
+                                seeds=seeds_of(name, sb3_trials)))
     if not agents:
         raise ValueError("nothing to run: give at least one model or SB3 agent")
     return Experiment(agents, seeds=range(first_seed, first_seed + int(trials)),
@@ -130,13 +163,19 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
               sb3_budget=20_000, eval_every=None, eval_episodes=10, pilco_kwargs=None,
               dynamics_kwargs=None, sb3_kwargs=None, backend="joblib", n_jobs=2,
               scheduler=None, client=None, progress=True, grid=None,
-              eval_seed=10_000, sb3_trials=None, report_only=False) -> dict:
+              eval_seed=10_000, sb3_trials=None, report_only=False, first_seed=0,
+              agent_trials=None, sb3_budgets=None) -> dict:
     """Run (or resume) the assessment and write every table, figure and the report.
 
-    ``trials`` seeds per agent (0, 1, ...); ``models``: PILCO dynamics, aliases of
-    :mod:`pilco_agent.registry` (``gp``, ``pbp-full``, ``pbp-diagonal``, ``cp``, ...; ``pbp``
-    here means both propagations); ``sb3``: ``sac``, ``td3``, ``ppo``;
-    ``iterations``: PILCO's ``P``; ``sb3_budget``: SB3 env steps; ``eval_every``: ``None``
+    ``trials`` seeds per agent (``first_seed``, ``first_seed + 1``, ...; choose seeds no
+    default was tuned on); ``agent_trials``: ``{label: seeds}`` for single agents (e.g.
+    ``{"gp": 100}``, the thesis' count, beside 20 for the others); ``models``: PILCO
+    dynamics, aliases of :mod:`pilco_agent.registry` (``gp``, ``pbp-full``, ``pbp-diagonal``,
+    ``cp``, ...; ``pbp`` here means both propagations); ``sb3``: SB3 kinds (``sac``, ``td3``,
+    ``ppo``, ``tqc``, ``crossq``, ``sac-hur``);
+    ``iterations``: PILCO's ``P``; ``sb3_budget``: SB3 env steps, ``sb3_budgets``
+    ``{label: steps}`` for single SB3 agents (e.g. a high-update-ratio agent whose every step
+    costs 20 updates); ``eval_every``: ``None``
     (default) evaluates every agent on the common grid
     (:func:`~pilco_agent.harness.evaluation.eval_grid`), ``N`` the SB3 agents every ``N``
     steps and PILCO after every trial (the schedule of the records before the grid);
@@ -151,7 +190,8 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
     os.makedirs(out_dir, exist_ok=True)
     exp = build_experiment(trials, models, sb3, iterations, sb3_budget, eval_every,
                            eval_episodes, pilco_kwargs, dynamics_kwargs, sb3_kwargs, grid=grid,
-                           eval_seed=eval_seed, sb3_trials=sb3_trials)
+                           eval_seed=eval_seed, sb3_trials=sb3_trials, first_seed=first_seed,
+                           agent_trials=agent_trials, sb3_budgets=sb3_budgets)
     results = os.path.join(out_dir, "results.jsonl")
     runs = run_experiment(exp, results, backend=backend, n_jobs=n_jobs, scheduler=scheduler,
                           client=client, progress=progress,
