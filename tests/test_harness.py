@@ -578,3 +578,23 @@ def test_sb3_kinds_build_train_save_and_load_as_their_algorithm(kind, tmp_path):
     obs = np.stack([env.observation_space.sample() for _ in range(4)])
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0],
                                   agent.predict(obs, deterministic=True)[0])
+
+
+def test_ratios_against_the_best_model_free_agent():
+    """At each rate the model-free agent that reaches it first is the reference of every PILCO
+    agent; a rate no model-free agent reaches gives a lower bound from the one evaluated
+    longest; a PILCO agent that does not reach it says so."""
+    from pilco_agent.harness.reproduce import _best_model_free_md
+    curves = {"gp": {"seconds": [4.0, 8.0, 12.0], "success_rate": [0.0, 0.6, 0.95]},
+              "cp": {"seconds": [4.0, 8.0, 12.0], "success_rate": [0.0, 0.2, 0.6]},
+              "sac": {"seconds": [100.0, 200.0, 300.0], "success_rate": [0.2, 0.5, 0.92]},
+              "crossq": {"seconds": [40.0, 80.0], "success_rate": [0.6, 0.7]}}
+    rows = _best_model_free_md(curves, {}, ["gp", "cp"], ["sac", "crossq"]).splitlines()[2:]
+    assert rows == [
+        "| 0.95 | sac | not reached in 300 s | gp | 12.0 s | > 25 | - |",
+        "| 0.95 | sac | not reached in 300 s | cp | not reached | - | - |",
+        "| 0.90 | sac | 300.0 s | gp | 12.0 s | 25.0 | - |",
+        "| 0.90 | sac | 300.0 s | cp | not reached | - | - |",
+        "| 0.50 | crossq | 40.0 s | gp | 8.0 s | 5.0 | - |",
+        "| 0.50 | crossq | 40.0 s | cp | 12.0 s | 3.3 | - |"]
+    assert _best_model_free_md(curves, {}, ["gp"], []) == ""

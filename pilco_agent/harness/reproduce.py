@@ -38,6 +38,7 @@ from pilco_agent.harness.metrics import (
     km_cell,
     learning_curve,
     ratio_ci,
+    seconds_to_reach,
 )
 
 #: reproduction groups of models: the thesis' BNN is run with both PBP propagations
@@ -301,6 +302,11 @@ def tables(runs, exp, iterations) -> tuple[str, str, str, dict]:
     t42 = _table_4_2(agg, exp, pilco_labels, sb3_labels, P)
     curves = {a: learning_curve(rs) for a, rs in by_agent.items() if rs}
     ratio_md = _ratio_md(curves, runs_by_agent=by_agent) if "gp" in curves else ""
+    best = _best_model_free_md(curves, by_agent, pilco_labels, sb3_labels)
+    if best:
+        ratio_md += ("\n\nAgainst the best model-free agent at each rate (the one that reaches "
+                     "it with the least interaction; picked on these seeds, which flatters "
+                     "it):\n\n" + best)
     return t41, t42, ratio_md, agg
 
 
@@ -377,6 +383,50 @@ def _ratio_md(curves, reference="gp", runs_by_agent=None) -> str:
                                    runs_by_agent.get(reference, []), rate)
         sets.append(ratios)
     return _ratio_table(*sets)
+
+
+def _best_model_free_md(curves, runs_by_agent, pilco_labels, sb3_labels,
+                        reference="gp") -> str:
+    """Against the strongest alternative a user would pick: at the reference's final success
+    rate and the lower :data:`RATIO_RATES`, the model-free agent that reaches the rate with the
+    least interaction, and its interaction over each PILCO agent's, with a bootstrap
+    interval (:func:`~pilco_agent.harness.metrics.ratio_ci`, the seeds of both agents
+    resampled; the best agent is picked on the same seeds, which flatters it; none for the
+    reference at its own final rate, a property of the same seeds). If no
+    model-free agent reaches the rate, the one evaluated longest gives a lower bound."""
+    sb3 = [a for a in sb3_labels if a in curves]
+    pilco = [a for a in pilco_labels if a in curves]
+    if not sb3 or not pilco or reference not in curves:
+        return ""
+    final = curves[reference]["success_rate"][-1]
+    if final is None:
+        return ""
+    rows = ["| target success rate | best model-free agent | its interaction | PILCO agent | "
+            "PILCO's interaction | ratio (model-free / PILCO) | ratio 95% CI (seeds "
+            "resampled) |", "|---|---|---|---|---|---|---|"]
+    for rate in [final] + [r for r in RATIO_RATES if r < final - 1e-9]:
+        reach = {a: seconds_to_reach(curves[a], rate) for a in sb3}
+        reached = [a for a in sb3 if reach[a] is not None]
+        if reached:
+            best = min(reached, key=lambda a: (reach[a], sb3.index(a)))
+            best_text = f"{reach[best]:.1f} s"
+        else:
+            best = max(sb3, key=lambda a: (curves[a]["seconds"][-1], -sb3.index(a)))
+            best_text = f"not reached in {curves[best]['seconds'][-1]:.0f} s"
+        for p in pilco:
+            t = seconds_to_reach(curves[p], rate)
+            if t is None:
+                rows.append(f"| {fmt(rate)} | {best} | {best_text} | {p} | not reached | - | - |")
+                continue
+            ratio = (fmt(reach[best] / t, ".1f") if reach[best] is not None
+                     else f"> {curves[best]['seconds'][-1] / t:.0f}")
+            lo, hi = (None, None) if (p == reference and rate == final) else ratio_ci(
+                runs_by_agent.get(best, []), runs_by_agent.get(p, []), rate)
+            ci = "-" if lo is None or math.isnan(lo) else "[" + ", ".join(
+                "∞" if math.isinf(v) else f"{v:.1f}" for v in (lo, hi)) + "]"
+            rows.append(f"| {fmt(rate)} | {best} | {best_text} | {p} | {t:.1f} s | {ratio} | "
+                        f"{ci} |")
+    return "\n".join(rows)
 
 
 def _ratio_table(*ratio_sets) -> str:
