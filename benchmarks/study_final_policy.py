@@ -9,8 +9,9 @@ P), evaluate its final policy on the harness's seeded evaluation episodes (10 ep
 any more interaction, run policy searches and evaluate each result the same way:
 
 * ``warm``: the agent's own next search (L-BFGS from the final policy, its budget);
-* ``warm-h40``: the same with the planning horizon set to the evaluation's 40 steps (the
-  agent's horizon may have grown past the episode);
+* ``warm-episode`` (``warm-h40`` in the first records): the same with the planning horizon
+  set to the evaluation episode's length (40 steps on the pendulum; the agent's horizon may
+  have grown past it; skipped when they are equal);
 * ``fresh-i``: ``--restarts`` searches from fresh random policies (the agent's own
   initialisation), each with the agent's budget.
 
@@ -19,8 +20,15 @@ the policy it returns tell whether the gap is the search's local optimum (fresh 
 better swing-ups and the planned J ranks them), the horizon, or the model. One JSON line per
 seed. TUNING seeds: whatever this study leads to is chosen here and reported on other seeds.
 
+The same measurement answers a second question on any env (``--env``, ``--kind``): is a run
+stuck on a plateau (the cart-pole's planned J near 31 for many iterations, then a drop to 15
+within one iteration) because its model holds no better policy, or because the search does not
+find one? Cut the run at the plateau (``--iterations 3``) and look at the fresh searches.
+
     python benchmarks/study_final_policy.py --seeds 0-7 --out final_policy.jsonl
     python benchmarks/study_final_policy.py --summarise final_policy.jsonl
+    python benchmarks/study_final_policy.py --env pilco/CartPoleSwingUp-v0 --kind pilco-sparse-gp \
+        --seeds 0-0 --iterations 3 --restarts 6 --out cartpole_plateau.jsonl
 """
 from __future__ import annotations
 
@@ -36,14 +44,13 @@ from pilco_agent.harness.evaluation import evaluate_agent
 from pilco_agent.harness.experiment import ResultStore, platform_info, read_records
 from pilco_agent.rollout.search import optimize_policy
 
-ENV_ID = "pilco/PendulumODE-v0"
-KIND = "pilco-gp"
 EVAL_EPISODES, EVAL_SEED = 10, 10_000     # the harness's evaluation
 
 
 def true_J(agent) -> tuple[float, float]:
     """``(mean J, success rate)`` of the agent's current policy on the harness's episodes."""
-    ev = evaluate_agent(agent, ENV_ID, None, KIND, EVAL_EPISODES, EVAL_SEED)
+    ev = evaluate_agent(agent, agent.study_env_id, None, agent.study_kind, EVAL_EPISODES,
+                        EVAL_SEED)
     return float(ev["J_mean"]), float(ev["success_rate"])
 
 
@@ -65,10 +72,12 @@ def search(agent, model, start_params, horizon, rng) -> dict:
             "seconds": seconds}
 
 
-def study(seed: int, iterations: int, restarts: int) -> dict:
+def study(seed: int, iterations: int, restarts: int, env_id: str = "pilco/PendulumODE-v0",
+          kind: str = "pilco-gp") -> dict:
     t0 = time.perf_counter()
-    env = make_env(ENV_ID, None, KIND)
-    agent = build_agent(KIND, env, seed)
+    env = make_env(env_id, None, kind)
+    agent = build_agent(kind, env, seed)
+    agent.study_env_id, agent.study_kind = env_id, kind
     agent.learn(n_iterations=iterations)
     train_seconds = time.perf_counter() - t0
     final = agent.policy.get_params()
@@ -78,15 +87,18 @@ def study(seed: int, iterations: int, restarts: int) -> dict:
     model = agent._new_model()
     rng = np.random.default_rng([seed, 17])
     model.fit(X, Y, rng=np.random.default_rng(rng.integers(2 ** 63)))
-    searches = {"warm": search(agent, model, final, agent.horizon, rng),
-                "warm-h40": search(agent, model, final, 40, rng)}
+    searches = {"warm": search(agent, model, final, agent.horizon, rng)}
+    episode = getattr(env.spec, "max_episode_steps", None)
+    if episode is not None and int(episode) != agent.horizon:
+        searches["warm-episode"] = search(agent, model, final, int(episode), rng)
     init_kwargs = agent._policy_init_kwargs()
     for i in range(restarts):
         agent.policy.initialize(rng, **init_kwargs)
         searches[f"fresh-{i}"] = search(agent, model, agent.policy.get_params(), agent.horizon,
                                         rng)
     agent.policy.set_params(final)
-    return {"seed": seed, "iterations": iterations, "horizon": int(agent.horizon),
+    return {"seed": seed, "env": env_id, "kind": kind, "iterations": iterations,
+            "horizon": int(agent.horizon),
             "final_true_J": J0, "final_success_rate": rate0,
             "final_planned_J": last.get("predicted_return"),
             "first_success_iteration": next((h["iteration"] for h in agent.history
@@ -103,8 +115,8 @@ def _jp(v) -> str:
 def summarise(records) -> str:
     """One line per seed (true J, planned J in brackets) and the effect of keeping the search
     with the lowest planned J among the warm one and the fresh ones."""
-    lines = ["seed  horizon | final policy | warm search | warm, horizon 40 | fresh searches, "
-             "sorted by planned J"]
+    lines = ["seed  horizon | final policy | warm search | warm, episode's horizon | fresh "
+             "searches, sorted by planned J"]
     changes = []
     for r in sorted(records, key=lambda r: r["seed"]):
         s = r["searches"]
@@ -113,9 +125,11 @@ def summarise(records) -> str:
         pick = min([s["warm"]] + fresh, key=lambda v: v["planned_J"])
         changes.append(pick["true_J"] - r["final_true_J"])
         planned = r["final_planned_J"]
+        episode = s.get("warm-episode") or s.get("warm-h40")
         lines.append(f"{r['seed']:4d}  {r['horizon']:7d} | {r['final_true_J']:.2f} "
                      f"({'-' if planned is None else f'{planned:.2f}'}) | {_jp(s['warm'])} | "
-                     f"{_jp(s['warm-h40'])} | " + ", ".join(_jp(v) for v in fresh))
+                     f"{_jp(episode) if episode else '-'} | "
+                     + ", ".join(_jp(v) for v in fresh))
     if records:
         finals = [r["final_true_J"] for r in records]
         lines.append(f"{len(records)} seeds: final true J mean {np.mean(finals):.2f}; keeping "
@@ -128,6 +142,8 @@ def summarise(records) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="pilco/PendulumODE-v0")
+    p.add_argument("--kind", default="pilco-gp", help="a PILCO agent kind of the harness")
     p.add_argument("--seeds", type=parse_seeds, default=list(range(4)))
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--restarts", type=int, default=4)
@@ -144,7 +160,7 @@ def main(argv=None) -> int:
     for seed in args.seeds:
         if seed in done:
             continue
-        rec = study(seed, args.iterations, args.restarts)
+        rec = study(seed, args.iterations, args.restarts, args.env, args.kind)
         if store:
             store.append(rec)
         records.append(rec)
