@@ -37,6 +37,14 @@ algorithm, plus ``noise_std`` for TD3's Gaussian action noise.
   declares): the raw, unwrapped angle of our env grows without bound and a neural network
   cannot generalise over it. PILCO does the same expansion inside its model and policy (in the
   order ``[x, sin, cos]`` of :mod:`pilco_agent.moments`);
+* TQC and CrossQ take the zoo's pendulum entries (TQC ``Pendulum-v0``, its newest pendulum
+  entry: ``learning_rate=1e-3``, ``use_sde=True``, ``train_freq=gradient_steps=64``, nets
+  64x64, ``log_std_init=-2``; CrossQ ``Pendulum-v1``: ``policy_delay=2``, nets 256x256 for
+  actor and critic instead of sb3-contrib's MuJoCo default critic of 2048x2048, which trained
+  at 4.8 steps/s here (the zoo's: 14.7, on a busier machine) and, on seed 200, never swung the
+  pendulum up within 5000 steps);
+  ``train_freq=64`` is an update schedule (one update per step on average), not a duration,
+  so it is kept;
 * everything else is the zoo's / SB3's default (SAC: ``learning_rate=1e-3``, nets 256x256,
   buffer 1e6, batch 256, ``learning_starts=100``; TD3: ``learning_rate=1e-3``, nets [400, 300],
   buffer 2e5, ``train_freq=gradient_steps=1``; PPO: ``learning_rate=1e-3``,
@@ -87,10 +95,13 @@ SB3_HYPERPARAMS = {
     # per environment step
     "sac-hur": {"policy": "MlpPolicy", "learning_rate": 1e-3, "gamma": 0.98, "train_freq": 1,
                 "gradient_steps": 20},
-    # TQC with SAC's settings, CrossQ with sb3-contrib's defaults (their zoo entries are not
-    # checked yet), the discount per second kept as for SAC (0.99 -> 0.98)
-    "tqc": {"policy": "MlpPolicy", "learning_rate": 1e-3, "gamma": 0.98},
-    "crossq": {"policy": "MlpPolicy", "gamma": 0.98},
+    # the zoo's TQC Pendulum-v0 (its newest pendulum entry) and CrossQ Pendulum-v1 entries,
+    # the discount per second kept as for SAC (0.99 -> 0.98)
+    "tqc": {"policy": "MlpPolicy", "learning_rate": 1e-3, "gamma": 0.98, "use_sde": True,
+            "train_freq": 64, "gradient_steps": 64,
+            "policy_kwargs": {"log_std_init": -2, "net_arch": [64, 64]}},
+    "crossq": {"policy": "MlpPolicy", "gamma": 0.98, "policy_delay": 2,
+               "policy_kwargs": {"net_arch": [256, 256]}},
 }
 
 #: the class behind each SB3 kind: ``(module, class name, the policy module it saves)``
