@@ -13,7 +13,11 @@ any more interaction, run policy searches and evaluate each result the same way:
   set to the evaluation episode's length (40 steps on the pendulum; the agent's horizon may
   have grown past it; skipped when they are equal);
 * ``fresh-i``: ``--restarts`` searches from fresh random policies (the agent's own
-  initialisation), each with the agent's budget.
+  initialisation), each with the agent's budget;
+* ``warm-rich`` (``--rich N``, pendulum only): the warm search on a model fitted to the agent's
+  data plus ``N`` true transitions from states uniform over the phase-portrait box (angle in
+  [-pi/2, 3pi/2], angular velocity in [-8, 8]) with uniform random torques: what a far better
+  model (data the agent never had) would make of the same policy.
 
 A search's planned J (the model's expected cost over the planning horizon) and the true J of
 the policy it returns tell whether the gap is the search's local optimum (fresh starts find
@@ -33,6 +37,7 @@ find one? Cut the run at the plateau (``--iterations 3``) and look at the fresh 
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 
@@ -72,8 +77,25 @@ def search(agent, model, start_params, horizon, rng) -> dict:
             "seconds": seconds}
 
 
+def rich_model(agent, n: int, rng):
+    """The agent's model class fitted to its data plus ``n`` true pendulum transitions from
+    uniform states and torques (see the module docstring)."""
+    from pilco_agent.envs.pendulum import pendulum_delta
+    env = agent.env.unwrapped
+    X = np.column_stack([rng.uniform(-8.0, 8.0, n),
+                         rng.uniform(-np.pi / 2, 3 * np.pi / 2, n)])    # [omega, theta]
+    u_max = float(np.ravel(agent.u_max)[0])
+    u = rng.uniform(-u_max, u_max, n)
+    extra = copy.deepcopy(agent.buffer)
+    extra.append(X, u[:, None], X + pendulum_delta(X, u, env.dt, env.params))
+    Xm, Ym = extra.training_data(agent.layout)
+    model = agent._new_model()
+    model.fit(Xm, Ym, rng=np.random.default_rng(rng.integers(2 ** 63)))
+    return model
+
+
 def study(seed: int, iterations: int, restarts: int, env_id: str = "pilco/PendulumODE-v0",
-          kind: str = "pilco-gp") -> dict:
+          kind: str = "pilco-gp", rich: int = 0) -> dict:
     t0 = time.perf_counter()
     env = make_env(env_id, None, kind)
     agent = build_agent(kind, env, seed)
@@ -91,6 +113,9 @@ def study(seed: int, iterations: int, restarts: int, env_id: str = "pilco/Pendul
     episode = getattr(env.spec, "max_episode_steps", None)
     if episode is not None and int(episode) != agent.horizon:
         searches["warm-episode"] = search(agent, model, final, int(episode), rng)
+    if rich:
+        searches["warm-rich"] = search(agent, rich_model(agent, rich, rng), final,
+                                       agent.horizon, rng)
     init_kwargs = agent._policy_init_kwargs()
     for i in range(restarts):
         agent.policy.initialize(rng, **init_kwargs)
@@ -129,7 +154,8 @@ def summarise(records) -> str:
         lines.append(f"{r['seed']:4d}  {r['horizon']:7d} | {r['final_true_J']:.2f} "
                      f"({'-' if planned is None else f'{planned:.2f}'}) | {_jp(s['warm'])} | "
                      f"{_jp(episode) if episode else '-'} | "
-                     + ", ".join(_jp(v) for v in fresh))
+                     + ", ".join(_jp(v) for v in fresh)
+                     + (f" | rich model: {_jp(s['warm-rich'])}" if "warm-rich" in s else ""))
     if records:
         finals = [r["final_true_J"] for r in records]
         lines.append(f"{len(records)} seeds: final true J mean {np.mean(finals):.2f}; keeping "
@@ -147,6 +173,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=parse_seeds, default=list(range(4)))
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--restarts", type=int, default=4)
+    p.add_argument("--rich", type=int, default=0, metavar="N",
+                   help="pendulum: also search on a model with N extra true transitions")
     p.add_argument("--out", default=None, help="JSON lines (resumes: finished seeds skipped)")
     p.add_argument("--summarise", default=None, metavar="RECORDS",
                    help="print the summary of saved records; run nothing")
@@ -160,7 +188,7 @@ def main(argv=None) -> int:
     for seed in args.seeds:
         if seed in done:
             continue
-        rec = study(seed, args.iterations, args.restarts, args.env, args.kind)
+        rec = study(seed, args.iterations, args.restarts, args.env, args.kind, args.rich)
         if store:
             store.append(rec)
         records.append(rec)
