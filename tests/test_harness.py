@@ -54,7 +54,8 @@ SB3_FAST = {"sac": {"learning_starts": 40, "batch_size": 32},
             "td3": {"learning_starts": 40, "batch_size": 32},
             "ppo": {"n_steps": 40, "batch_size": 20, "n_epochs": 1},
             "sac-hur": {"learning_starts": 40, "batch_size": 32, "gradient_steps": 2},
-            "tqc": {"learning_starts": 40, "batch_size": 32},
+            "tqc": {"learning_starts": 40, "batch_size": 32, "train_freq": 1,
+                    "gradient_steps": 1},     # the kind's 64-step rollouts overshoot 80 steps
             "crossq": {"learning_starts": 40, "batch_size": 32}}
 
 

@@ -44,7 +44,8 @@ algorithm, plus ``noise_std`` for TD3's Gaussian action noise.
   at 4.8 steps/s here (the zoo's: 14.7, on a busier machine) and, on seed 200, never swung the
   pendulum up within 5000 steps);
   ``train_freq=64`` is an update schedule (one update per step on average), not a duration,
-  so it is kept;
+  so it is kept (SB3 collects whole 64-step rollouts, so a TQC run may overshoot its budget
+  by up to 63 steps; the record's ``timesteps`` are the steps it took);
 * everything else is the zoo's / SB3's default (SAC: ``learning_rate=1e-3``, nets 256x256,
   buffer 1e6, batch 256, ``learning_starts=100``; TD3: ``learning_rate=1e-3``, nets [400, 300],
   buffer 2e5, ``train_freq=gradient_steps=1``; PPO: ``learning_rate=1e-3``,
