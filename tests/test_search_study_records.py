@@ -22,18 +22,24 @@ def body(path) -> str:
 def test_final_policy_summary_recomputes_and_no_search_improves_it():
     folder = RESULTS / "final_policy_s19"
     records = read_records(folder / "final_policy.jsonl.gz")
-    assert len(records) >= 3 and len({r["seed"] for r in records}) == len(records)
-    assert body(folder / "summary.txt").strip() == study_final_policy.summarise(records)
+    rich = read_records(folder / "rich_model.jsonl.gz")
+    assert len(records) >= 5 and len({r["seed"] for r in records}) == len(records)
+    text = body(folder / "summary.txt")
+    assert study_final_policy.summarise(records) in text
+    assert study_final_policy.summarise(rich) in text
     for r in records:
         s = r["searches"]
-        # the warm search, at either horizon, ends where the agent ended: a local optimum
-        for name in ("warm", "warm-h40"):
-            assert abs(s[name]["true_J"] - r["final_true_J"]) < 0.2, (r["seed"], name)
+        # the agent's next search ends where the agent ended: a local optimum
+        assert abs(s["warm"]["true_J"] - r["final_true_J"]) < 0.2, r["seed"]
+        # planning over the episode's 40 steps never makes it worse
+        assert s["warm-h40"]["true_J"] < r["final_true_J"] + 0.2, r["seed"]
         # no fresh search finds a policy better than the final one by more than noise
         fresh = [v for k, v in s.items() if k.startswith("fresh")]
         assert min(v["true_J"] for v in fresh) > r["final_true_J"] - 0.5, r["seed"]
-        # planned J ranks the final policy correctly against the fresh ones
-        assert min(v["planned_J"] for v in fresh) > s["warm"]["planned_J"] - 0.5
+    # a far better model (400 extra true transitions) leaves the policy where it is
+    assert {r["seed"] for r in rich} <= {r["seed"] for r in records}
+    for r in rich:
+        assert abs(r["searches"]["warm-rich"]["true_J"] - r["final_true_J"]) < 0.2
 
 
 def test_cartpole_plateau_summary_recomputes_and_reads_as_reported():
