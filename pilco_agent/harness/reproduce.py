@@ -420,13 +420,19 @@ def _best_model_free_md(curves, runs_by_agent, pilco_labels, sb3_labels,
                 continue
             ratio = (fmt(reach[best] / t, ".1f") if reach[best] is not None
                      else f"> {curves[best]['seconds'][-1] / t:.0f}")
-            lo, hi = (None, None) if (p == reference and rate == final) else ratio_ci(
+            ci = (None, None) if (p == reference and rate == final) else ratio_ci(
                 runs_by_agent.get(best, []), runs_by_agent.get(p, []), rate)
-            ci = "-" if lo is None or math.isnan(lo) else "[" + ", ".join(
-                "∞" if math.isinf(v) else f"{v:.1f}" for v in (lo, hi)) + "]"
             rows.append(f"| {fmt(rate)} | {best} | {best_text} | {p} | {t:.1f} s | {ratio} | "
-                        f"{ci} |")
+                        f"{_ci_text(ci)} |")
     return "\n".join(rows)
+
+
+def _ci_text(ci) -> str:
+    """A ratio's interval ``(low, high)`` as ``[low, high]`` (``∞`` for an end at which the
+    agent does not reach the rate; ``-`` without an interval)."""
+    if not ci or ci[0] is None or math.isnan(ci[0]):
+        return "-"
+    return "[" + ", ".join("∞" if math.isinf(v) else f"{v:.1f}" for v in ci) + "]"
 
 
 def _ratio_table(*ratio_sets) -> str:
@@ -443,11 +449,8 @@ def _ratio_table(*ratio_sets) -> str:
             reach = (f"not reached in {r['max_seconds']:.0f} s" if r.get("max_seconds")
                      else "not reached")
             ratio = f"> {r['ratio_above']:.0f}" if r.get("ratio_above") else "-"
-        ci = r.get("ci") or (None, None)
-        ci_text = "-" if ci[0] is None or math.isnan(ci[0]) else "[" + ", ".join(
-            "∞" if math.isinf(v) else f"{v:.1f}" for v in ci) + "]"
         rows.append(f"| {name} | {fmt(r['target_rate'])} | {reach} | {ratio} | "
-                    f"{fmt(r.get('best_rate'))} | {ci_text} |")
+                    f"{fmt(r.get('best_rate'))} | {_ci_text(r.get('ci'))} |")
     return "\n".join(rows)
 
 
