@@ -17,14 +17,13 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import sys
 import time
 
 import numpy as np
 
 from pilco_agent.harness.agents import build_agent, make_env
-from pilco_agent.harness.experiment import platform_info
+from pilco_agent.harness.experiment import ResultStore, platform_info
 from pilco_agent.rollout.engine import rollout
 
 
@@ -83,8 +82,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     rec = run(args.env, args.kind, args.seed)
     if args.out:
-        with open(args.out, "a") as fh:
-            fh.write(json.dumps(rec) + "\n")
+        ResultStore(args.out).append(rec)
     print(table(rec))
     return 0
 

@@ -52,14 +52,20 @@ from pilco_agent.rollout.search import optimize_policy
 EVAL_EPISODES, EVAL_SEED = 10, 10_000     # the harness's evaluation
 
 
-def true_J(agent) -> tuple[float, float]:
+def true_J(agent, env_id: str, kind: str) -> tuple[float, float]:
     """``(mean J, success rate)`` of the agent's current policy on the harness's episodes."""
-    ev = evaluate_agent(agent, agent.study_env_id, None, agent.study_kind, EVAL_EPISODES,
-                        EVAL_SEED)
+    ev = evaluate_agent(agent, env_id, None, kind, EVAL_EPISODES, EVAL_SEED)
     return float(ev["J_mean"]), float(ev["success_rate"])
 
 
-def search(agent, model, start_params, horizon, rng) -> dict:
+def fitted_model(agent, X, Y, rng):
+    """A fresh model of the agent's class fitted to ``(X, Y)``, as an iteration fits one."""
+    model = agent._new_model()
+    model.fit(X, Y, rng=np.random.default_rng(rng.integers(2 ** 63)))
+    return model
+
+
+def search(agent, model, start_params, horizon, rng, env_id, kind) -> dict:
     """One L-BFGS search on ``model`` from ``start_params`` with the agent's settings; the
     planned J of its result and the result's true J. The agent's policy is left at the
     result."""
@@ -71,7 +77,7 @@ def search(agent, model, start_params, horizon, rng) -> dict:
                           max_iter=s["opt_max_iter_solved"] or s["opt_max_iter"],
                           n_restarts=0, ftol=s["opt_ftol_solved"], rng=rng, n_jobs=1)
     seconds = time.perf_counter() - t0
-    J, rate = true_J(agent)
+    J, rate = true_J(agent, env_id, kind)
     return {"planned_J": float(res.value), "true_J": J, "success_rate": rate,
             "horizon": int(horizon), "lbfgs_iterations": int(res.n_iterations),
             "seconds": seconds}
@@ -88,10 +94,7 @@ def rich_model(agent, n: int, rng):
     u = rng.uniform(-u_max, u_max, n)
     extra = copy.deepcopy(agent.buffer)
     extra.append(X, u[:, None], X + pendulum_delta(X, u, env.dt, env.params))
-    Xm, Ym = extra.training_data(agent.layout)
-    model = agent._new_model()
-    model.fit(Xm, Ym, rng=np.random.default_rng(rng.integers(2 ** 63)))
-    return model
+    return fitted_model(agent, *extra.training_data(agent.layout), rng)
 
 
 def study(seed: int, iterations: int, restarts: int, env_id: str = "pilco/PendulumODE-v0",
@@ -99,28 +102,27 @@ def study(seed: int, iterations: int, restarts: int, env_id: str = "pilco/Pendul
     t0 = time.perf_counter()
     env = make_env(env_id, None, kind)
     agent = build_agent(kind, env, seed)
-    agent.study_env_id, agent.study_kind = env_id, kind
     agent.learn(n_iterations=iterations)
     train_seconds = time.perf_counter() - t0
     final = agent.policy.get_params()
-    J0, rate0 = true_J(agent)
+    J0, rate0 = true_J(agent, env_id, kind)
     last = agent.history[-1]
     X, Y = agent.training_data()
-    model = agent._new_model()
     rng = np.random.default_rng([seed, 17])
-    model.fit(X, Y, rng=np.random.default_rng(rng.integers(2 ** 63)))
-    searches = {"warm": search(agent, model, final, agent.horizon, rng)}
+    model = fitted_model(agent, X, Y, rng)
+    where = (env_id, kind)
+    searches = {"warm": search(agent, model, final, agent.horizon, rng, *where)}
     episode = getattr(env.spec, "max_episode_steps", None)
     if episode is not None and int(episode) != agent.horizon:
-        searches["warm-episode"] = search(agent, model, final, int(episode), rng)
+        searches["warm-episode"] = search(agent, model, final, int(episode), rng, *where)
     if rich:
         searches["warm-rich"] = search(agent, rich_model(agent, rich, rng), final,
-                                       agent.horizon, rng)
+                                       agent.horizon, rng, *where)
     init_kwargs = agent._policy_init_kwargs()
     for i in range(restarts):
         agent.policy.initialize(rng, **init_kwargs)
         searches[f"fresh-{i}"] = search(agent, model, agent.policy.get_params(), agent.horizon,
-                                        rng)
+                                        rng, *where)
     agent.policy.set_params(final)
     return {"seed": seed, "env": env_id, "kind": kind, "iterations": iterations,
             "horizon": int(agent.horizon),
