@@ -178,6 +178,7 @@ def _add_env(p):
 
 def build_parser() -> argparse.ArgumentParser:
     from pilco_agent.harness.agents import SB3_KINDS, agent_kinds
+    from pilco_agent.harness.experiment import PILCO_REVISION, PILCO_REVISION_SETTINGS
     from pilco_agent.harness.reproduce import model_names
     AGENT_KINDS = agent_kinds()
     parser = argparse.ArgumentParser(prog="pilco-agent", description=_description(),
@@ -282,6 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
                                               "repeatable, e.g. sac-hur=5000")
     p.add_argument("--pilco-kwargs", type=lambda s: _json_arg(s, "--pilco-kwargs"), default={},
                    help='PilcoAgent settings for every model, e.g. \'{"opt_max_iter": 30}\'')
+    p.add_argument("--pilco-revision", type=int, choices=sorted(PILCO_REVISION_SETTINGS),
+                   default=PILCO_REVISION,
+                   help=f"the revision of the PILCO defaults to run (default {PILCO_REVISION}; "
+                        f"1: before the guided search, the plan of records made then)")
     p.add_argument("--dynamics-kwargs", type=_kv_json, action="append", default=[],
                    metavar="MODEL=JSON",
                    help="model settings, repeatable: 'pbp={\"hidden\": [50], \"epochs\": 40}', "
@@ -456,7 +461,7 @@ def _cmd_reproduce(args) -> int:
                     scheduler=args.scheduler, grid={"n": args.grid}, eval_seed=args.eval_seed,
                     sb3_trials=args.sb3_trials, report_only=args.report_only,
                     first_seed=args.first_seed, agent_trials=dict(args.agent_trials),
-                    sb3_budgets=dict(args.agent_budget))
+                    sb3_budgets=dict(args.agent_budget), pilco_revision=args.pilco_revision)
     print(f"wrote {len(out['files'])} files to {args.out}/ (report: "
           f"{os.path.join(args.out, 'report.md')})")
     return 0

@@ -18,6 +18,7 @@ def recomputed():
     runs = read_records(os.path.join(HERE, "results.jsonl.gz"))
     # the last command of docs/reproduction/README.md (its experiment; the records' schedule)
     exp = build_experiment(trials=20, models="gp,pbp,cp", sb3="sac,td3,ppo", sb3_trials=5,
+                           pilco_revision=1,
                            sb3_budget=20000, eval_every=1000)
     return runs, exp, tables(runs, exp, 10)
 

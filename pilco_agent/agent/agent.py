@@ -73,6 +73,7 @@ from pilco_agent.metrics import completion_time, is_success
 from pilco_agent.models.base import DynamicsModel
 from pilco_agent.policies import Policy, RBFPolicy
 from pilco_agent.rollout import CovarianceError, StateLayout, optimize_policy, rollout
+from pilco_agent.rollout.plan import guided_start, guided_start_fits
 from pilco_agent.serialization import jsonable
 from pilco_agent.task import TaskSpec
 from pilco_agent.validation import as_count, as_float_array, check_mean_cov
@@ -183,7 +184,13 @@ class PilcoAgent:
         visited states with angles uniform; ``"start"``, from the planning start
         distribution as PILCO's reference scenarios do; ``"start+target"``, half from the
         start distribution and half around the cost's target with the start's spread, so that
-        a swing-up policy has basis functions where it must balance; ``"visited"``).
+        a swing-up policy has basis functions where it must balance; ``"visited"``),
+        guided_search (once a trial has succeeded, a second search starts from an RBF policy
+        that follows the best plan of the model's mean, found by dynamic programming on a
+        state grid (:func:`~pilco_agent.rollout.plan.guided_start`), and the lower planned J
+        of the two searches is kept: the local search alone keeps the pendulum in a swing-up
+        with an extra pump; ``"auto"``: where the grid fits, an RBF policy with at most 2
+        state and 2 action dimensions; ``True``: an error where it does not; ``False``).
 
     Seeding: ``seed`` (an int, or ``None`` for fresh OS entropy kept as ``seed_entropy``)
     seeds the agent's generator ``rng``, from which every trial's reset seed and random
@@ -206,7 +213,8 @@ class PilcoAgent:
                  trial_steps=None, opt_max_iter=None, opt_restarts=None,
                  opt_ftol_solved=None, opt_max_iter_solved=None, exploration=None,
                  discount=None, action_repeat=None, start_distribution=None,
-                 policy_centres=None, seed: int | None = None, verbose: int = 0,
+                 policy_centres=None, guided_search=None, seed: int | None = None,
+                 verbose: int = 0,
                  tensorboard_log: str | None = None):
         if task is not None and not isinstance(task, TaskSpec):
             raise TypeError(f"task must be a pilco_agent.task.TaskSpec, got "
@@ -218,7 +226,8 @@ class PilcoAgent:
                      opt_restarts=opt_restarts, opt_ftol_solved=opt_ftol_solved,
                      opt_max_iter_solved=opt_max_iter_solved, exploration=exploration,
                      discount=discount, action_repeat=action_repeat,
-                     start_distribution=start_distribution, policy_centres=policy_centres)
+                     start_distribution=start_distribution, policy_centres=policy_centres,
+                     guided_search=guided_search)
         self._explicit: dict[str, Any] = {k: check_setting(k, v) for k, v in given.items()
                                           if v is not None}
         parts = dict(policy=policy, policy_kwargs=policy_kwargs, dynamics=dynamics,
@@ -583,12 +592,14 @@ class PilcoAgent:
         if self.iteration == 0 and self.n_trials == s["n_random_trials"]:
             self.policy.initialize(self.rng, **self._policy_init_kwargs())
         m0, S0 = self._starts()
+        guided, plan_J = self._guided_start(model) if self.solved else (None, None)
         res = optimize_policy(model, self.policy, self.cost, m0, S0, self.horizon, self.layout,
                               max_iter=s["opt_max_iter_solved" if self.solved else "opt_max_iter"],
                               n_restarts=0 if self.solved else s["opt_restarts"],
                               ftol=s["opt_ftol_solved"] if self.solved else None,
                               exploration=s["exploration"], discount=s["discount"],
-                              rng=self.rng, init_kwargs=self._policy_init_kwargs())
+                              rng=self.rng, init_kwargs=self._policy_init_kwargs(),
+                              extra_starts=[] if guided is None else [guided])
         t2 = time.perf_counter()
         self.logger.debug(f"iteration {self.iteration + 1}: model fitted in {t1 - t0:.1f} s, "
                           f"policy search {res.value:.4f} after {res.n_iterations} L-BFGS "
@@ -640,8 +651,13 @@ class PilcoAgent:
             # which search won (0: the warm start) and the best finite final value of the
             # fresh restarts (None: no restart ran, or none ever saw a finite value)
             "opt_best_search": res.best_search,
-            "opt_fresh_best": min((v for v in res.restart_values[1:] if np.isfinite(v)),
-                                  default=None),
+            "opt_fresh_best": min((v for v in res.restart_values[1 + (guided is not None):]
+                                   if np.isfinite(v)), default=None),
+            # the guided search (None: none ran): its plan's cost sum on the model mean and
+            # the search's final value; opt_best_search 1 when it was kept
+            "opt_guided_plan_J": plan_J,
+            "opt_guided_value": (None if guided is None
+                                 else _finite_or_none(res.restart_values[1])),
             "seconds_fit": t1 - t0, "seconds_policy": t2 - t1, "seconds_trial": t3 - t2,
             "done": bool(done),
         }
@@ -650,6 +666,22 @@ class PilcoAgent:
                 record[f"model_{k}"] = v
         self.history.append(record)
         return record
+
+    def _guided_start(self, model):
+        """``(params, plan_J)`` of the guided search's start, or ``(None, None)`` when the
+        setting is off, the grid does not fit (``"auto"``) or the plan is not finite (a
+        warning)."""
+        if (self.settings["guided_search"] is False
+                or not guided_start_fits(self.policy, self.layout)):
+            return None, None
+        m0, _ = self.start_distribution()
+        params, plan_J = guided_start(model, self.policy, self.cost, self.layout, m0,
+                                      self.horizon, self.buffer.states)
+        if not (np.isfinite(plan_J) and np.all(np.isfinite(params))):
+            warnings.warn("guided search skipped this iteration: the plan on the model's mean "
+                          "is not finite", RuntimeWarning, stacklevel=2)
+            return None, None
+        return params, plan_J
 
     def _predicted_trajectory(self, model, m_start, S_start):
         """``(trajectory, None)``: the model's prediction for the current policy from the start

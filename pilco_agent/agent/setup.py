@@ -35,6 +35,7 @@ from pilco_agent.costs import Cost
 from pilco_agent.models.base import DynamicsModel
 from pilco_agent.policies import Policy
 from pilco_agent.rollout import StateLayout
+from pilco_agent.rollout.plan import MAX_PLAN_ACTION_DIM, MAX_PLAN_STATE_DIM, guided_start_fits
 from pilco_agent.task import TaskSpec, task_spec_of
 from pilco_agent.validation import as_float_array, check_mean_cov
 
@@ -325,6 +326,11 @@ def resolve_setup(explicit: dict, task: TaskSpec | None, info: EnvInfo) -> Setup
     cost = make_cost(explicit, task, D, angle_dims)
     policy_spec, policy_kwargs = part("policy", "rbf", explicit, defaults)
     policy = make_policy(policy_spec, policy_kwargs, layout, U, info.u_max)
+    if settings["guided_search"] is True and not guided_start_fits(policy, layout):
+        raise ValueError(f"guided_search=True plans on a state grid: it needs an RBF policy "
+                         f"and at most {MAX_PLAN_STATE_DIM} state and {MAX_PLAN_ACTION_DIM} "
+                         f"action dimensions, this agent has a {type(policy).__name__}, {D} "
+                         f"and {U}; use guided_search='auto' or False")
     dyn_spec, dyn_kwargs = part("dynamics", "gp", explicit, defaults)
     if isinstance(dyn_spec, str):
         dynamics_class(dyn_spec)

@@ -35,13 +35,13 @@ SETTING_DEFAULTS: dict[str, Any] = {
     "opt_max_iter": 100, "opt_restarts": 1, "opt_ftol_solved": 1e-6,
     "opt_max_iter_solved": None, "exploration": 0.0,
     "discount": 1.0, "action_repeat": 1, "start_distribution": "task",
-    "policy_centres": "visited",
+    "policy_centres": "visited", "guided_search": "auto",
 }
 #: settings added after archive format 2 first shipped: a stored state without them gets
 #: these values (what every agent did before they existed)
 LATER_SETTINGS: dict[str, Any] = {"action_repeat": 1, "start_distribution": "task",
                                   "opt_ftol_solved": DEFAULT_FTOL, "opt_max_iter_solved": None,
-                                  "policy_centres": "visited"}
+                                  "policy_centres": "visited", "guided_search": False}
 TRIAL_STEPS_WORDS = ("initial", "horizon")
 #: ``start_distribution``: ``"task"`` (the declared start, else the observed starts' mean with
 #: ``1e-2 I``) or ``"observed"`` (mean and covariance of the observed starts)
@@ -51,6 +51,11 @@ START_DISTRIBUTIONS = ("task", "observed")
 #: start distribution, as PILCO's reference scenarios initialise their policies) or
 #: ``"start+target"`` (half from the start distribution, half around the cost's target)
 POLICY_CENTRES = ("visited", "start", "start+target")
+#: ``guided_search``: once a trial has succeeded, also start the policy search from a policy
+#: that follows the best plan of the model's mean (:mod:`pilco_agent.rollout.plan`); ``"auto"``
+#: where the plan's grid fits (an RBF policy, at most 2 state and 2 action dimensions),
+#: ``True`` (an error where it does not fit) or ``False``
+GUIDED_SEARCH = ("auto", True, False)
 
 
 def _is_int(v) -> bool:
@@ -102,6 +107,10 @@ def check_setting(name: str, value) -> Any:
         if value not in POLICY_CENTRES:
             raise ValueError(f"policy_centres must be one of {list(POLICY_CENTRES)}, "
                              f"got {value!r}")
+        return value
+    if name == "guided_search":
+        if not any(value is v or (isinstance(v, str) and value == v) for v in GUIDED_SEARCH):
+            raise ValueError(f"guided_search must be 'auto', True or False, got {value!r}")
         return value
     if name in ("opt_max_iter", "opt_restarts"):
         return _int(name, value, 0)

@@ -37,6 +37,15 @@ from pilco_agent.serialization import jsonable
 logger = logging.getLogger("pilco_agent")
 
 DEFAULT_ENV = "pilco/PendulumODE-v0"
+#: the revision of the PILCO agents' library defaults that new tasks run. A change of a default
+#: that changes what a run does is a new revision: a PILCO task names its revision (revision 1,
+#: before any such change, is left out, so its keys are those of the records made then), and a
+#: task of an older revision runs with the settings that revision had
+#: (:data:`PILCO_REVISION_SETTINGS`), so old plans stay reproducible and their records never
+#: pass for runs of the new defaults.
+PILCO_REVISION = 2
+#: settings each revision differs by from the current defaults (2: the guided search, session 21)
+PILCO_REVISION_SETTINGS = {1: {"guided_search": False}, 2: {}}
 
 
 def is_timing_key(key: str) -> bool:
@@ -109,8 +118,12 @@ class Experiment:
     eval_seed: int = 10_000
     diagnostics: tuple = ()
     diagnostics_grid: dict | None = None
+    pilco_revision: int = PILCO_REVISION
 
     def __post_init__(self):
+        if self.pilco_revision not in PILCO_REVISION_SETTINGS:
+            raise ValueError(f"pilco_revision must be one of {sorted(PILCO_REVISION_SETTINGS)}, "
+                             f"got {self.pilco_revision!r}")
         self.agents = [a if isinstance(a, AgentSpec) else AgentSpec(a) for a in self.agents]
         self.seeds = [int(s) for s in self.seeds]
         if not self.agents or not self.seeds:
@@ -143,6 +156,8 @@ class Experiment:
                     "diagnostics_grid": self.diagnostics_grid,
                     "keep_grids": bool(self.diagnostics) and seed == self.seeds[0],
                 }
+                if is_pilco(spec.kind) and self.pilco_revision != 1:
+                    task["pilco_revision"] = int(self.pilco_revision)
                 if every is None:   # the common grid; an explicit eval_every keeps old keys
                     task["eval_grid"] = {**DEFAULT_GRID, **{k: float(v) for k, v in
                                                             self.eval_grid.items()}}
@@ -212,7 +227,10 @@ def _run_task(task: dict) -> dict:
     spec, dt = env_clock(env)
     schedule = EvalSchedule(task["env_id"], task["env_kwargs"], kind, task["eval_episodes"],
                             task["eval_seed"], dt)
-    agent = build_agent(kind, env, task["seed"], task["kwargs"])
+    overrides = task["kwargs"]
+    if is_pilco(kind):
+        overrides = {**PILCO_REVISION_SETTINGS[task.get("pilco_revision", 1)], **overrides}
+    agent = build_agent(kind, env, task["seed"], overrides)
     record = {k: v for k, v in task.items()}
     # the common grid (tasks without eval_every); records before it had eval_every only
     grid = eval_grid(env, **task["eval_grid"]) if task.get("eval_every") is None else None

@@ -28,7 +28,8 @@ import numpy as np
 
 from pilco_agent import registry
 from pilco_agent.harness.agents import PILCO_PREFIX, SB3_KINDS, is_pilco
-from pilco_agent.harness.experiment import AgentSpec, Experiment, run_experiment
+from pilco_agent.harness.experiment import (PILCO_REVISION, AgentSpec, Experiment,
+                                            run_experiment)
 from pilco_agent.harness.metrics import (
     CENSORED_LEGEND,
     aggregate,
@@ -119,7 +120,8 @@ def _positive_int(what):
 def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
                      sb3_budget=20_000, eval_every=None, eval_episodes=10, pilco_kwargs=None,
                      dynamics_kwargs=None, sb3_kwargs=None, first_seed=0, grid=None,
-                     eval_seed=10_000, sb3_trials=None, agent_trials=None, sb3_budgets=None):
+                     eval_seed=10_000, sb3_trials=None, agent_trials=None, sb3_budgets=None,
+                     pilco_revision=PILCO_REVISION):
     """The :class:`Experiment` of :func:`reproduce` (see there for the arguments)."""
     dynamics_kwargs = dict(dynamics_kwargs or {})
     sb3_kwargs = dict(sb3_kwargs or {})
@@ -157,7 +159,8 @@ def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations
         raise ValueError("nothing to run: give at least one model or SB3 agent")
     return Experiment(agents, seeds=range(first_seed, first_seed + int(trials)),
                       eval_episodes=eval_episodes, eval_every=eval_every, eval_seed=eval_seed,
-                      diagnostics=tuple(snapshot_iterations(iterations)), diagnostics_grid=grid)
+                      diagnostics=tuple(snapshot_iterations(iterations)), diagnostics_grid=grid,
+                      pilco_revision=pilco_revision)
 
 
 def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations=10,
@@ -165,7 +168,7 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
               dynamics_kwargs=None, sb3_kwargs=None, backend="joblib", n_jobs=2,
               scheduler=None, client=None, progress=True, grid=None,
               eval_seed=10_000, sb3_trials=None, report_only=False, first_seed=0,
-              agent_trials=None, sb3_budgets=None) -> dict:
+              agent_trials=None, sb3_budgets=None, pilco_revision=PILCO_REVISION) -> dict:
     """Run (or resume) the assessment and write every table, figure and the report.
 
     ``trials`` seeds per agent (``first_seed``, ``first_seed + 1``, ...; choose seeds no
@@ -192,7 +195,8 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
     exp = build_experiment(trials, models, sb3, iterations, sb3_budget, eval_every,
                            eval_episodes, pilco_kwargs, dynamics_kwargs, sb3_kwargs, grid=grid,
                            eval_seed=eval_seed, sb3_trials=sb3_trials, first_seed=first_seed,
-                           agent_trials=agent_trials, sb3_budgets=sb3_budgets)
+                           agent_trials=agent_trials, sb3_budgets=sb3_budgets,
+                           pilco_revision=pilco_revision)
     results = os.path.join(out_dir, "results.jsonl")
     runs = run_experiment(exp, results, backend=backend, n_jobs=n_jobs, scheduler=scheduler,
                           client=client, progress=progress,

@@ -78,6 +78,11 @@ class DynamicsModel(ABC):
     def predict(self, X, include_noise: bool = False):
         """Point predictions: ``(mean [N, E], var [N, E])``."""
 
+    def predict_mean(self, X) -> np.ndarray:
+        """Mean of the point predictions ``[N, E]`` at ``X [N, D]`` (a model may skip the
+        variances here; the default calls :meth:`predict`)."""
+        return self.predict(X)[0]
+
     @abstractmethod
     def predict_moments(self, m, S):
         """Gaussian input ``N(m [D], S [D, D])`` -> ``(M [E], S [E, E], C [D, E])``."""

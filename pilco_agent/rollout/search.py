@@ -160,7 +160,8 @@ class PolicyOptimizationResult:
     seconds: float
     n_jobs: int = 1
     n_flat_iterations: int = 0
-    #: the search whose point was kept: 0 the warm start, k the k-th fresh restart (-1: none)
+    #: the search whose point was kept, in start order: 0 the warm start, then the extra starts,
+    #: then the fresh restarts (-1: none)
     best_search: int = -1
 
 
@@ -281,13 +282,14 @@ def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayo
                     max_iter: int = 50, n_restarts: int = 0, exploration: float = 0.0,
                     discount: float = 1.0, rng: np.random.Generator | None = None,
                     init_kwargs: dict | None = None, ftol: float | None = None,
-                    gtol: float | None = None,
-                    n_jobs: int | str | None = None) -> PolicyOptimizationResult:
+                    gtol: float | None = None, n_jobs: int | str | None = None,
+                    extra_starts=()) -> PolicyOptimizationResult:
     """Minimise :func:`expected_return` with scipy's L-BFGS-B on its exact gradient.
 
     Searches (:func:`search_from`, ``max_iter`` iterations, stopping tolerances ``ftol`` and
-    ``gtol``): one from the policy's current parameters and one from each of ``n_restarts``
-    draws of ``policy.initialize(rng, **init_kwargs)`` (made here, in order), run on
+    ``gtol``): one from the policy's current parameters, one from each parameter vector of
+    ``extra_starts`` (e.g. :func:`~pilco_agent.rollout.plan.guided_start`) and one from each of
+    ``n_restarts`` draws of ``policy.initialize(rng, **init_kwargs)`` (made here, in order), run on
     ``n_jobs`` workers (:func:`resolve_n_jobs`). The best point evaluated by any search
     (lowest value, earliest search on a tie) is kept and set on the policy; if no search ever
     saw a finite value the policy is left unchanged. ``restart_values`` are the searches'
@@ -297,6 +299,12 @@ def optimize_policy(model, policy, cost, m0, S0, horizon: int, layout: StateLayo
     t0 = time.perf_counter()
     rng = np.random.default_rng() if rng is None else rng
     starts = [policy.get_params()]
+    for x in extra_starts:
+        x = np.asarray(x, float)
+        if x.shape != starts[0].shape:
+            raise ValueError(f"every extra start must have the policy's {starts[0].size} "
+                             f"parameters, got shape {list(x.shape)}")
+        starts.append(x.copy())
     for _ in range(int(n_restarts)):
         policy.initialize(rng, **(init_kwargs or {}))
         starts.append(policy.get_params())
