@@ -189,8 +189,9 @@ def study(seed, iterations, levels, cache):
 
 
 def summarise(records) -> str:
+    names = " ; ".join(records[0]["guided"]) if records else ""
     lines = ["seed | final true (planned) | DP on model mean | guided start planned -> polished "
-             "true (planned): final-ell ; unit-ell | kept (lower planned) true J"]
+             f"true (planned): {names} | kept (lower planned) true J"]
     finals, kept = [], []
     for r in sorted(records, key=lambda r: r["seed"]):
         g = r["guided"]
