@@ -12,10 +12,17 @@ from pilco_agent import PilcoAgent
 from pilco_agent.costs import SaturatingCost
 from pilco_agent.policies import LinearPolicy, RBFPolicy
 from pilco_agent.rollout import StateLayout, optimize_policy
-from pilco_agent.rollout.plan import (StateGrid, action_levels, follow_plan, greedy_plan,
-                                      guided_start, guided_start_fits, plan_centres,
-                                      state_grid, value_iteration)
-
+from pilco_agent.rollout.plan import (
+    StateGrid,
+    action_levels,
+    follow_plan,
+    greedy_plan,
+    guided_start,
+    guided_start_fits,
+    plan_centres,
+    state_grid,
+    value_iteration,
+)
 from tests.test_search import INIT, problem
 
 #: the pendulum's tip-distance cost weights on its features [omega, theta, sin, cos] (l = 1)

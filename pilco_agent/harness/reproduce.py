@@ -28,8 +28,7 @@ import numpy as np
 
 from pilco_agent import registry
 from pilco_agent.harness.agents import PILCO_PREFIX, SB3_KINDS, is_pilco
-from pilco_agent.harness.experiment import (PILCO_REVISION, AgentSpec, Experiment,
-                                            run_experiment)
+from pilco_agent.harness.experiment import PILCO_REVISION, AgentSpec, Experiment, run_experiment
 from pilco_agent.harness.metrics import (
     CENSORED_LEGEND,
     aggregate,

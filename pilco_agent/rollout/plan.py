@@ -36,6 +36,8 @@ from pilco_agent.rollout.layout import StateLayout
 MAX_PLAN_STATE_DIM = 2
 #: the largest action dimension (``n_levels^U`` actions per grid point)
 MAX_PLAN_ACTION_DIM = 2
+#: model inputs per ``predict_mean`` call of a plan (the grid has ~700k)
+PLAN_BLOCK = 20_000
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,7 @@ class StateGrid:
         weights ``[n, 2^D]`` (summing to 1)."""
         x = np.asarray(x, float)
         lo_idx, frac = [], []
-        for d, (axis, per) in enumerate(zip(self.axes, self.periodic)):
+        for d, (axis, per) in enumerate(zip(self.axes, self.periodic, strict=True)):
             step = axis[1] - axis[0]
             if per:
                 f = np.mod(x[:, d], 2 * np.pi) / step
@@ -214,8 +216,10 @@ def guided_start(model, policy, cost, layout: StateLayout, m0, horizon: int, vis
                          f"dimensions, got a {type(policy).__name__} with "
                          f"{layout.state_dim} and {layout.action_dim}")
 
-    def step(x, u):
-        return x + model.predict_mean(layout.model_point(x, u))
+    def step(x, u):      # in blocks: bounded memory whatever the model's predict builds
+        X = layout.model_point(x, u)
+        return x + np.concatenate([model.predict_mean(X[i:i + PLAN_BLOCK])
+                                   for i in range(0, len(X), PLAN_BLOCK)])
 
     grid = state_grid(visited, layout.angle_dims)
     levels = action_levels(policy.u_max, n_levels)
