@@ -228,3 +228,15 @@ def test_pendulum_agent_runs_the_guided_search_once_solved_and_records_it():
     assert records["auto"]["opt_guided_value"] is not None
     assert records[False]["opt_guided_plan_J"] is None
     assert records[False]["opt_guided_value"] is None
+
+
+def test_the_setting_survives_an_archive_and_old_archives_read_as_off(tmp_path):
+    import gymnasium as gym
+
+    from pilco_agent.agent.state import LATER_SETTINGS
+    for mode in ("auto", False):
+        agent = PilcoAgent("rbf", gym.make("pilco/PendulumODE-v0"), seed=0, guided_search=mode)
+        agent.save(tmp_path / "a.zip")
+        assert PilcoAgent.load(tmp_path / "a.zip").settings["guided_search"] == mode
+    # an archive written before the setting existed behaved as False
+    assert LATER_SETTINGS["guided_search"] is False

@@ -13,7 +13,8 @@ pytestmark = pytest.mark.slow          # the bootstrap intervals over the record
 
 HERE = os.path.join(os.path.dirname(__file__), "..", "docs", "reproduction_heldout")
 PLAN = dict(trials=10, models="gp", sb3="sac,tqc,td3,ppo,crossq", first_seed=200,
-            agent_trials={"gp": 100}, sb3_budget=20000, grid={"n": 25})   # the CLI default grid
+            agent_trials={"gp": 100}, sb3_budget=20000, sb3_budgets={"ppo": 100_000},
+            grid={"n": 25})   # the CLI default grid; PILCO revision: the default (2)
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +30,7 @@ def test_every_record_is_a_planned_run_once(recomputed):
     assert runs and all(r["key"] in keys for r in runs)
     assert len({r["key"] for r in runs}) == len(runs)
     assert all(r["seed"] >= 200 for r in runs)            # held out: no tuning seed
+    assert all(r.get("pilco_revision") == 2 for r in runs if r["agent"] == "gp")
 
 
 def test_table_4_2_is_recomputed_from_the_records(recomputed):
