@@ -103,6 +103,26 @@ def test_greedy_plan_follows_the_value_function():
     assert costs.sum() == pytest.approx(V[0][grid.interpolation(np.array([[-1.0]]))[0][0, 0]])
 
 
+def test_successors_that_are_not_finite_are_never_chosen():
+    """A model that extrapolates to NaN/inf beyond x = 3: the plan toward a target at 5 stops
+    at 3 instead of failing, and its costs stay finite."""
+    grid, levels, _, _ = integrator()
+
+    def step(x, u):
+        nxt = x + u
+        return np.where(nxt > 3.0, np.nan, np.where(nxt < -5.0, np.inf, nxt))
+
+    def cost(x):
+        return (x[:, 0] - 5.0) ** 2
+    V = value_iteration(step, cost, grid, levels, 6)
+    x = grid.points[:, 0]
+    assert np.all(np.isfinite(V[:, x <= 4]))      # from 4 the step back to 3 is finite
+    assert np.all(np.isinf(V[:-1, x > 4]))        # above 4 no successor is: V is inf
+    states, actions, costs = greedy_plan(step, cost, grid, levels, V, np.array([0.0]))
+    np.testing.assert_allclose(states[:, 0], [0, 1, 2, 3, 3, 3])
+    assert np.all(np.isfinite(costs))
+
+
 def true_pendulum_step(x, u, dt=0.1, substeps=10):
     """RK4 of the thesis' pendulum (m = l = 1, g 9.81, b 0.01, rod): the reference of
     ``benchmarks/thesis_J.py``."""

@@ -128,23 +128,42 @@ def action_levels(u_max, n_levels: int = 9) -> np.ndarray:
     return np.array(list(itertools.product(*per_dim)), float)
 
 
+def _successors(step, cost, x, u):
+    """``(x' [n, D], cost(x') [n])``; a successor that is not finite (a model extrapolating
+    without bound) costs ``inf`` and is replaced by its predecessor, so it is never chosen."""
+    nxt = np.asarray(step(x, u), float)
+    bad = ~np.all(np.isfinite(nxt), axis=1)
+    nxt = np.where(bad[:, None], x, nxt)
+    with np.errstate(invalid="ignore", over="ignore"):
+        c = np.asarray(cost(nxt), float)
+    return nxt, np.where(bad | ~np.isfinite(c), np.inf, c)
+
+
 def value_iteration(step, cost, grid: StateGrid, levels, horizon: int) -> np.ndarray:
     """Cost-to-go ``V [horizon + 1, n_grid]`` (``V[t]``: with ``t`` steps done, ``V[H] = 0``) of
     ``x' = step(x [n, D], u [n, U])`` with step cost ``cost(x') [n]``. Every grid point's
-    successor under every level is computed once (the system is time-invariant)."""
+    successor under every level is computed once (the system is time-invariant); a successor
+    that is not finite costs ``inf``."""
     if int(horizon) < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     levels = np.asarray(levels, float)
     pts = grid.points
     n, L = len(pts), len(levels)
-    nxt = step(np.repeat(pts, L, axis=0), np.tile(levels, (n, 1)))
-    c = np.asarray(cost(nxt), float).reshape(n, L)
+    nxt, c = _successors(step, cost, np.repeat(pts, L, axis=0), np.tile(levels, (n, 1)))
+    c = c.reshape(n, L)
     idx, wts = grid.interpolation(nxt)
     idx, wts = idx.reshape(n, L, -1), wts.reshape(n, L, -1)
     V = np.zeros((int(horizon) + 1, n))
     for t in range(int(horizon) - 1, -1, -1):
-        V[t] = np.min(c + np.sum(V[t + 1][idx] * wts, axis=-1), axis=1)
+        V[t] = np.min(c + _interpolate(V[t + 1], idx, wts), axis=1)
     return V
+
+
+def _interpolate(values, idx, wts):
+    """``sum_k values[idx[..., k]] wts[..., k]``, a zero weight contributing nothing even
+    where the value is ``inf``."""
+    with np.errstate(invalid="ignore"):
+        return np.sum(np.where(wts > 0, values[idx] * wts, 0.0), axis=-1)
 
 
 def greedy_plan(step, cost, grid: StateGrid, levels, V, x0):
@@ -156,10 +175,9 @@ def greedy_plan(step, cost, grid: StateGrid, levels, V, x0):
     x = np.asarray(x0, float).reshape(1, -1)
     states, actions, costs = [], [], []
     for t in range(H):
-        nxt = step(np.repeat(x, L, axis=0), levels)
-        c = np.asarray(cost(nxt), float)
+        nxt, c = _successors(step, cost, np.repeat(x, L, axis=0), levels)
         idx, wts = grid.interpolation(nxt)
-        best = int(np.argmin(c + np.sum(V[t + 1][idx] * wts, axis=1)))
+        best = int(np.argmin(c + _interpolate(V[t + 1], idx, wts)))
         states.append(x[0])
         actions.append(levels[best])
         costs.append(c[best])
