@@ -184,19 +184,27 @@ def main(argv=None) -> int:
     if args.summarise:
         print(summarise(read_records(args.summarise)))
         return 0
-    store = ResultStore(args.out) if args.out else None
-    done = {r["seed"] for r in store.read()} if store else set()
+    run_seeds(args.seeds, lambda seed: study(seed, args.iterations, args.restarts, args.env,
+                                             args.kind, args.rich), summarise, args.out)
+    return 0
+
+
+def run_seeds(seeds, run_one, summarise_fn, out=None) -> list:
+    """``run_one(seed)`` for every seed not yet in the JSON lines ``out`` (resumes), each record
+    appended as it finishes and its summary line printed; then the summary of all."""
+    store = ResultStore(out) if out else None
     records = store.read() if store else []
-    for seed in args.seeds:
+    done = {r["seed"] for r in records}
+    for seed in seeds:
         if seed in done:
             continue
-        rec = study(seed, args.iterations, args.restarts, args.env, args.kind, args.rich)
+        rec = run_one(seed)
         if store:
             store.append(rec)
         records.append(rec)
-        print(summarise([rec]).splitlines()[1], flush=True)
-    print(summarise(records))
-    return 0
+        print(summarise_fn([rec]).splitlines()[1], flush=True)
+    print(summarise_fn(records))
+    return records
 
 
 if __name__ == "__main__":

@@ -38,12 +38,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from study_final_policy import fitted_model, search, true_J  # noqa: E402
+from study_final_policy import fitted_model, run_seeds, search, true_J  # noqa: E402
 
 from pilco_agent.cli import parse_seeds  # noqa: E402
 from pilco_agent.envs.pendulum import pendulum_cost  # noqa: E402
 from pilco_agent.harness.agents import build_agent, make_env  # noqa: E402
-from pilco_agent.harness.experiment import ResultStore, platform_info, read_records  # noqa: E402
+from pilco_agent.harness.experiment import platform_info, read_records  # noqa: E402
 from pilco_agent.models.gp.maths import se_kernel  # noqa: E402
 from pilco_agent.rollout.engine import expected_return  # noqa: E402
 
@@ -222,18 +222,8 @@ def main(argv=None) -> int:
     if args.summarise:
         print(summarise(read_records(args.summarise)))
         return 0
-    store = ResultStore(args.out) if args.out else None
-    records = store.read() if store else []
-    done = {r["seed"] for r in records}
-    for seed in args.seeds:
-        if seed in done:
-            continue
-        rec = study(seed, args.iterations, args.levels, args.cache)
-        if store:
-            store.append(rec)
-        records.append(rec)
-        print(summarise([rec]).splitlines()[1], flush=True)
-    print(summarise(records))
+    run_seeds(args.seeds, lambda seed: study(seed, args.iterations, args.levels, args.cache),
+              summarise, args.out)
     return 0
 
 
