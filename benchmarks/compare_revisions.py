@@ -5,7 +5,7 @@ revision 1, before the guided search, and of revision 2, with it), pairs them by
 prints per seed: the final evaluation's mean J and success rate, the interaction (learned from)
 before the first successful evaluation, and the wall clock; then, over the paired seeds, the
 mean of each and the mean paired difference of J with a 95% percentile bootstrap interval over
-seeds (2000 resamples, seed 17).
+seeds (:func:`pilco_agent.harness.metrics.bootstrap_ci`, the reports' intervals).
 
     python benchmarks/compare_revisions.py A/results.jsonl B/results.jsonl --agent gp \
         --names "revision 1" "revision 2"
@@ -18,28 +18,23 @@ import sys
 import numpy as np
 
 from pilco_agent.harness.experiment import read_records
+from pilco_agent.harness.metrics import bootstrap_ci, first_success
 
 
 def summary(record) -> dict:
     """Final J, final success rate, seconds learned from before the first successful
     evaluation (``None``: never), wall clock of a ``reproduce`` record."""
     ev = record["evaluations"]
-    first = next((e["interaction_seconds"] for e in ev if e["success_rate"] >= 0.5), None)
+    first = first_success(ev)
     return {"J": float(ev[-1]["J_mean"]), "success": float(ev[-1]["success_rate"]),
-            "first": first, "wall": float(record["wall_seconds"]),
+            "first": None if first is None else first["interaction_seconds"],
+            "wall": float(record["wall_seconds"]),
             "revision": record.get("pilco_revision", 1)}
 
 
 def by_seed(path, agent) -> dict:
     return {r["seed"]: summary(r) for r in read_records(path)
             if r["agent"] == agent and not r.get("error")}
-
-
-def bootstrap_mean(d, n=2000, seed=17):
-    rng = np.random.default_rng(seed)
-    d = np.asarray(d, float)
-    means = d[rng.integers(0, len(d), (n, len(d)))].mean(axis=1)
-    return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
 def compare(a: dict, b: dict, names) -> str:
@@ -56,7 +51,8 @@ def compare(a: dict, b: dict, names) -> str:
                      f"{y['success']:.1f} | {fmt(x['first'])} / {fmt(y['first'])} | "
                      f"{x['wall']:.0f} / {y['wall']:.0f} s |")
     d = [b[s]["J"] - a[s]["J"] for s in seeds]
-    mean, lo, hi = bootstrap_mean(d)
+    mean = float(np.mean(d))
+    lo, hi = bootstrap_ci((np.asarray(d),), np.mean, vectorized=False)
     ja, jb = [a[s]["J"] for s in seeds], [b[s]["J"] for s in seeds]
     lines += ["", f"{len(seeds)} paired seeds ({seeds[0]}-{seeds[-1]}): mean final J "
               f"{np.mean(ja):.2f} ({names[0]}) and {np.mean(jb):.2f} ({names[1]}); paired "

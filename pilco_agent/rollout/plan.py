@@ -192,16 +192,17 @@ def plan_centres(horizon: int, n_basis: int) -> np.ndarray:
 
 
 def follow_plan(policy, layout: StateLayout, params, states, actions, cost,
-                near_cost: float = 0.2) -> np.ndarray:
+                near_cost: float = 0.2, centre_idx=None) -> np.ndarray:
     """RBF parameters (``policy``'s size, an :class:`~pilco_agent.policies.rbf.RBFPolicy`) that
     follow a plan ``states [H, D]``, ``actions [H, U]``: centres at the plan states of
-    :func:`plan_centres` (the policy's ``n_basis``; a shorter plan repeats its last state),
+    :func:`plan_centres` (or ``centre_idx``, ``n_basis`` indices; a shorter plan repeats its
+    last state),
     pseudo-targets ``arcsin(u / u_max)`` (clipped to ``+-0.999``), except where the state's cost
     is below ``near_cost``: there the current policy's (``params``) preliminary output;
     length-scales the current policy's."""
     states, actions = np.asarray(states, float), np.asarray(actions, float)
     N = policy.n_basis
-    idx = plan_centres(len(states), N)
+    idx = plan_centres(len(states), N) if centre_idx is None else np.asarray(centre_idx, int)
     idx = np.concatenate([idx, np.full(N - len(idx), len(states) - 1, int)])
     S = states[idx]
     Z = layout.policy_point(S)                                    # [N, P]
@@ -211,6 +212,17 @@ def follow_plan(policy, layout: StateLayout, params, states, actions, cost,
     near = np.asarray(cost(S), float) < near_cost
     _, _, log_ell = policy.unpack(params)
     return policy.pack(Z, np.where(near[None, :], current, target), np.asarray(log_ell))
+
+
+def mean_step(model, layout: StateLayout):
+    """``step(x [n, D], u [n, U]) -> x + model mean of the change [n, D]``, the model's mean
+    called in blocks of :data:`PLAN_BLOCK` inputs (bounded memory whatever its predict
+    builds)."""
+    def step(x, u):
+        X = layout.model_point(x, u)
+        return x + np.concatenate([model.predict_mean(X[i:i + PLAN_BLOCK])
+                                   for i in range(0, len(X), PLAN_BLOCK)])
+    return step
 
 
 def guided_start_fits(policy, layout: StateLayout) -> bool:
@@ -234,11 +246,7 @@ def guided_start(model, policy, cost, layout: StateLayout, m0, horizon: int, vis
                          f"dimensions, got a {type(policy).__name__} with "
                          f"{layout.state_dim} and {layout.action_dim}")
 
-    def step(x, u):      # in blocks: bounded memory whatever the model's predict builds
-        X = layout.model_point(x, u)
-        return x + np.concatenate([model.predict_mean(X[i:i + PLAN_BLOCK])
-                                   for i in range(0, len(X), PLAN_BLOCK)])
-
+    step = mean_step(model, layout)
     grid = state_grid(visited, layout.angle_dims)
     levels = action_levels(policy.u_max, n_levels)
     V = value_iteration(step, cost, grid, levels, horizon)

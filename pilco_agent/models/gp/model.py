@@ -364,15 +364,11 @@ class GPModel(DynamicsModel):
 
     def predict_mean(self, X) -> np.ndarray:
         """Posterior mean of ``f`` at ``X [N*, D]``, ``[N*, E]`` (no variances: what a plan over
-        a grid of many points needs), in blocks of 20000 points."""
+        a grid of many points needs; the plan calls it in blocks)."""
         self._require_fitted()
         X = validation.as_float_array(X, "X", shape=(None, self._X.shape[1]))
-        mean = np.empty((X.shape[0], self._Y.shape[1]))
-        for i in range(0, X.shape[0], 20_000):
-            for a in range(mean.shape[1]):
-                Ks = se_kernel(self._X, X[i:i + 20_000], self._ell[a], self._sf2[a])
-                mean[i:i + 20_000, a] = Ks.T @ self._beta[a]
-        return mean
+        return np.stack([se_kernel(self._X, X, self._ell[a], self._sf2[a]).T @ self._beta[a]
+                         for a in range(self._Y.shape[1])], axis=1)
 
     def predict_moments(self, m, S):
         """Exact moments for ``x ~ N(m [D], S [D, D])``: ``(M [E], S [E, E], C [D, E])``.
