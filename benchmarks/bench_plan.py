@@ -1,9 +1,16 @@
 """The guided search's hot path: predicting every grid point's successor under every action
 level (``value_iteration`` on the pendulum's grid: 241 x 320 states x 9 levels = 694k model
-inputs). Prints the time of ``GPModel.predict_mean`` (the mean only, what the plan calls)
-against the baseline ``GPModel.predict`` (mean and variance) on the same inputs, their ratio
-and the whole ``guided_start`` (median of ``--repeats``), for a GP of ``--n`` transitions
-(440: the pendulum after 10 iterations).
+inputs). Prints, for a GP of ``--n`` transitions (440: the pendulum after 10 iterations),
+medians of ``--repeats``:
+
+* ``GPModel.predict_mean`` (the mean only, what the plan calls) against the baseline
+  ``GPModel.predict`` (mean and variance) on the same inputs, and their ratio;
+* the whole ``guided_start`` with the plan's blocks of ``PLAN_BLOCK`` model inputs against
+  session 21's blocks of 20000 (the baseline: temporaries that leave the cache), and the ratio;
+* PBP (the thesis' 4 x 50 networks, fitted on the same data): its mean over the plan's
+  inputs in both block sizes, and its ReLU moments (``relu_moments_np``, one ``erfcx`` per
+  element) against the reference ``relu_moments`` with the extra ``ndtr`` the old fast path
+  made (``ndtr``, ``log_ndtr``), on one block of a 50-unit layer.
 
     python benchmarks/bench_plan.py [--n 440] [--repeats 3]
 """
@@ -17,19 +24,32 @@ import numpy as np
 
 from pilco_agent.costs import SaturatingCost
 from pilco_agent.models.gp import GPModel
+from pilco_agent.models.pbp import PBPModel
+from pilco_agent.models.pbp.maths import ndtr, relu_moments, relu_moments_np
 from pilco_agent.policies import RBFPolicy
-from pilco_agent.rollout import StateLayout
+from pilco_agent.rollout import StateLayout, plan
 from pilco_agent.rollout.plan import action_levels, guided_start, state_grid
 
 
-def pendulum_gp(n: int, rng) -> GPModel:
+def pendulum_data(n: int, rng):
+    """``(X [n, 4], Y [n, 2])``: pendulum-like transitions over the whole phase space."""
     x = np.column_stack([rng.uniform(-8, 8, n), rng.uniform(-np.pi / 2, 3 * np.pi / 2, n)])
     u = rng.uniform(-2.5, 2.5, n)
     X = np.column_stack([x[:, 0], np.sin(x[:, 1]), np.cos(x[:, 1]), u])
     Y = np.column_stack([0.3 * (u - 4.9 * np.sin(x[:, 1])), 0.1 * x[:, 0]])
+    return X, Y
+
+
+def pendulum_gp(X, Y) -> GPModel:
+    """A GP on ``X, Y`` with fixed pendulum-like hyper-parameters."""
     return GPModel.from_hyperparameters(X, Y, lengthscales=[[5.0, 1.0, 1.0, 5.0]] * 2,
                                         signal_variance=[1.0, 0.5],
                                         noise_variance=[1e-4, 1e-5])
+
+
+def plan_mean(model, X, block: int) -> np.ndarray:
+    """The model's mean at ``X`` in blocks of ``block`` inputs, as the plan calls it."""
+    return np.concatenate([model.predict_mean(X[i:i + block]) for i in range(0, len(X), block)])
 
 
 def median_time(fn, repeats: int) -> float:
@@ -48,7 +68,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args(argv)
     rng = np.random.default_rng(0)
-    model = pendulum_gp(args.n, rng)
+    data = pendulum_data(args.n, rng)
+    model = pendulum_gp(*data)
     layout = StateLayout.default(2, 1, [1])
     visited = np.array([[-8.0, 0.0], [8.0, 2 * np.pi]])
     grid = state_grid(visited, layout.angle_dims)
@@ -65,11 +86,35 @@ def main(argv=None) -> int:
     policy.initialize(rng)
     t_start = median_time(lambda: guided_start(model, policy, cost, layout, np.zeros(2), 60,
                                                visited), args.repeats)
+    block = plan.PLAN_BLOCK
+    plan.PLAN_BLOCK = 20_000
+    t_start_old = median_time(lambda: guided_start(model, policy, cost, layout, np.zeros(2), 60,
+                                                   visited), args.repeats)
+    plan.PLAN_BLOCK = block
+
+    pbp = PBPModel(epochs=20, seed=0).fit(*data)
+    t_pbp = {b: median_time(lambda b=b: plan_mean(pbp, X, b), args.repeats)
+             for b in (20_000, block)}
+    m = rng.uniform(-3, 3, (2, 50, block))
+    v = rng.uniform(0.1, 2.0, (2, 50, block))
+    t_relu_np = median_time(lambda: [relu_moments_np(m, v) for _ in range(20)], args.repeats)
+    t_relu_ref = median_time(lambda: [(relu_moments(m, v), ndtr(-m / np.sqrt(v)))
+                                      for _ in range(20)], args.repeats)
+
     print(f"GP of {args.n} transitions, {len(X)} model inputs ({grid.shape[0]} x "
           f"{grid.shape[1]} states x {len(levels)} levels), median of {args.repeats}:")
     print(f"  predict (mean and variance, baseline): {t_full:.2f} s")
     print(f"  predict_mean:                          {t_mean:.2f} s  ratio {t_full / t_mean:.1f}x")
-    print(f"  guided_start (grid, 60-step DP, plan, start): {t_start:.2f} s")
+    print(f"  guided_start (grid, 60-step DP, plan, start), blocks of 20000 (baseline): "
+          f"{t_start_old:.2f} s")
+    print(f"  guided_start, blocks of {block}:  {t_start:.2f} s  "
+          f"ratio {t_start_old / t_start:.1f}x")
+    print(f"PBP 4 x 50 (fitted on the same data), mean over the {len(X)} inputs:")
+    print(f"  blocks of 20000 (baseline): {t_pbp[20_000]:.2f} s")
+    print(f"  blocks of {block}:  {t_pbp[block]:.2f} s  ratio {t_pbp[20_000] / t_pbp[block]:.1f}x")
+    print(f"  ReLU moments of a [2, 50, {block}] block, x20: reference + ndtr (baseline) "
+          f"{t_relu_ref:.3f} s, relu_moments_np {t_relu_np:.3f} s  ratio "
+          f"{t_relu_ref / t_relu_np:.1f}x")
     return 0
 
 

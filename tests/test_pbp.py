@@ -418,6 +418,36 @@ def test_kernel_normal_cdf_and_inverse_mills_ratio():
     assert below == pytest.approx(above, rel=1e-13)
 
 
+def test_numpy_relu_moments_against_mpmath_and_the_reference():
+    """relu_moments_np (one erfcx per element) against 40-digit mpmath for Phi(a), Phi(-a) and
+    the ReLU's mean and variance of N(m, 1), from the far left tail to the right, and equal to
+    the autograd reference relu_moments (ndtr/log_ndtr) on random inputs; finite everywhere."""
+    mp = pytest.importorskip("mpmath")
+    mp.mp.dps = 40
+    a = np.concatenate([-np.logspace(0, 8, 60), np.linspace(-45, 40, 341), [0.0]])
+    mb, vb, _, Phi, Phim, phi, _, al = pm.relu_moments_np(a, np.ones_like(a))
+    assert np.all(np.isfinite(mb)) and np.all(np.isfinite(vb)) and np.all(vb >= 0)
+    np.testing.assert_array_equal(al, a)
+    for i, x in enumerate(a):
+        X = mp.mpf(x)
+        assert Phi[i] == pytest.approx(float(mp.ncdf(X)), rel=1e-13, abs=1e-300), x
+        assert Phim[i] == pytest.approx(float(mp.ncdf(-X)), rel=1e-13, abs=1e-300), x
+        assert phi[i] == pytest.approx(float(mp.npdf(X)), rel=1e-13, abs=1e-300), x
+        if x > -30:       # the mean and variance of max(a, 0) vanish faster than x86 doubles
+            mean = X * mp.ncdf(X) + mp.npdf(X)
+            second = (X * X + 1) * mp.ncdf(X) + X * mp.npdf(X)
+            assert mb[i] == pytest.approx(float(mean), rel=1e-10, abs=1e-300), x
+            assert vb[i] == pytest.approx(float(second - mean * mean), rel=1e-7,
+                                          abs=1e-12 * float(second)), x
+    rng = np.random.default_rng(3)
+    # |alpha| < 6 here: further left both forms lose ~alpha^2 eps in the mean's cancellation
+    m, v = rng.uniform(-3, 3, (4, 50)), rng.uniform(0.25, 2.0, (4, 50))
+    fast, ref = pm.relu_moments_np(m, v), pm.relu_moments(m, v)
+    for f, r in zip((fast[0], fast[1], fast[3], fast[5], fast[6], fast[7]), ref, strict=True):
+        np.testing.assert_allclose(f, r, rtol=1e-10, atol=1e-300)   # the variance cancels
+    np.testing.assert_allclose(fast[4], ndtr(-m / np.sqrt(v)), rtol=1e-12, atol=1e-300)
+
+
 def test_fit_runs_the_kernel_and_matches_the_numpy_fit(monkeypatch):
     """PBPModel.fit through the kernel and through the numpy reference (numba 'missing'):
     the same posterior (the prior sweep in between included)."""

@@ -28,9 +28,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.special as sps
 
 from pilco_agent.autodiff import plan_moments
+from pilco_agent.models.pbp.maths import relu_moments_np
 
 __all__ = ["Plan", "backward", "forward", "moments"]
 
@@ -129,23 +129,6 @@ class Plan:
 # ---------------------------------------------------------------------------------------------
 # the ReLU's moments (numpy) and their derivatives
 # ---------------------------------------------------------------------------------------------
-def _relu(m, v):
-    """:func:`pilco_agent.models.pbp.maths.relu_moments` in plain numpy (no autograd dispatch
-    on the hot path), also returning what the reverse mode needs: ``(mb, vb, vb_raw, Phi, Phim,
-    phi, s, al)`` with ``vb_raw`` the variance before its floor at 0 and ``Phim = Phi(-al)``."""
-    s = np.sqrt(np.maximum(v, _TINY))
-    al = m / s
-    Phi = sps.ndtr(al)
-    Phim = sps.ndtr(-al)
-    logphi = -0.5 * al * al - _LOG_SQRT_2PI
-    phi = np.exp(logphi)
-    gam = np.exp(logphi - sps.log_ndtr(al))
-    vp = m + s * gam
-    mb = Phi * vp
-    vb_raw = mb * vp * Phim + Phi * v * (1.0 - gam * (gam + al))
-    return mb, np.maximum(vb_raw, 0.0), vb_raw, Phi, Phim, phi, s, al
-
-
 def _max0_grad(x):
     """Autograd's share of a cotangent passed by ``maximum(x, 0)``: 1, 1/2, 0."""
     return np.where(x > 0, 1.0, np.where(x == 0, 0.5, 0.0))
@@ -182,7 +165,7 @@ def _full_forward(plan, m, S, keep):
                 cache.append((mu, None))
             return mu_a, Sig_a, K_a, cache
         v = dg.copy()
-        mb, vb, vb_raw, Phi, Phim, phi, s, al = _relu(mu_a, v)
+        mb, vb, vb_raw, Phi, Phim, phi, s, al = relu_moments_np(mu_a, v)
         he = _hermite(al, order)                          # He_0 .. He_{order-1}
         # w_k = u_k / sqrt(k!), u_1 = Phi, u_k = phi He_{k-2} / s^(k-1)
         w = [None, Phi * isf[1]]
@@ -275,7 +258,7 @@ def _diag_forward(plan, m, S, keep):
             if keep:
                 cache.append((mu, None))
             return mu_a, v_a, K_a, cache
-        mb, vb, vb_raw, Phi, Phim, phi, s, al = _relu(mu_a, v_a)
+        mb, vb, vb_raw, Phi, Phim, phi, s, al = relu_moments_np(mu_a, v_a)
         if keep:
             cache.append((mu, (K_a, mb, vb_raw, Phi, Phim, phi, s, al)))
         mu, var, K = mb, vb, K_a * Phi[None, :]

@@ -73,6 +73,7 @@ __all__ = [
     "propagate_diagonal",
     "propagate_full",
     "relu_moments",
+    "relu_moments_np",
     "stacked_layers",
 ]
 
@@ -82,6 +83,9 @@ _V_INIT = _B0 / (_A0 - 1.0)          # 1.2
 _SITE_V_INIT = (_A0 - 1.0) / _B0     # 5/6
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _TINY = 1e-300
+_INV_SQRT_2 = 1.0 / math.sqrt(2.0)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_SQRT_2_OVER_PI = math.sqrt(2.0 / math.pi)
 
 
 @primitive
@@ -117,6 +121,31 @@ def relu_moments(m, v):
     mb = Phi * vp
     vb = mb * vp * ndtr(-al) + Phi * v * (1.0 - gam * (gam + al))
     return mb, anp.maximum(vb, 0.0), Phi, phi, s, al
+
+
+def relu_moments_np(m, v):
+    """:func:`relu_moments` in plain numpy with one special function per element (``erfcx``;
+    ``ndtr`` and ``log_ndtr`` cost about 5x more), also returning what the fit and the fast
+    reverse mode need: ``(mean, var, var_raw, Phi(alpha), Phi(-alpha), phi(alpha), s, alpha)``,
+    ``var_raw`` the variance before its floor at 0.
+
+    With ``e = erfcx(|alpha| / sqrt 2)``: the smaller tail ``Phi(-|alpha|) = e exp(-alpha^2/2) / 2``
+    (the larger is one minus it, accurate since it is at least 1/2), and the inverse Mills
+    ratio ``phi / Phi`` is ``sqrt(2/pi) / e`` for ``alpha <= 0``, finite for every alpha."""
+    s = np.sqrt(np.maximum(v, _TINY))
+    al = m / s
+    g = np.exp(-0.5 * al * al)
+    e = sps.erfcx(np.abs(al) * _INV_SQRT_2)
+    tail = 0.5 * e * g
+    pos = al > 0
+    Phi = np.where(pos, 1.0 - tail, tail)
+    Phim = np.where(pos, tail, 1.0 - tail)
+    phi = g * _INV_SQRT_2PI
+    gam = np.where(pos, phi / np.where(pos, Phi, 1.0), _SQRT_2_OVER_PI / e)
+    vp = m + s * gam
+    mb = Phi * vp
+    vb_raw = mb * vp * Phim + Phi * v * (1.0 - gam * (gam + al))
+    return mb, np.maximum(vb_raw, 0.0), vb_raw, Phi, Phim, phi, s, al
 
 
 def _linear_mean(layer, mu):
@@ -553,5 +582,5 @@ def point_forward(net, Xn):
             va = (np.matmul(M * M, v1) + np.matmul(V, m1 * m1 + v1)) / nin
         if l == len(layers) - 1:
             break
-        m, v, _, _, _, _ = relu_moments(ma, va)
+        m, v = relu_moments_np(ma, va)[:2]
     return ma[:, 0, :].T, va[:, 0, :].T
