@@ -19,6 +19,7 @@ from pilco_agent.rollout.plan import (
     greedy_plan,
     guided_start,
     guided_start_fits,
+    mean_step,
     plan_centres,
     state_grid,
     value_iteration,
@@ -162,6 +163,25 @@ def test_plan_on_the_true_pendulum_reaches_the_independent_optimum():
                                   visited)
     assert 15.33 - 0.01 <= plan_J <= 15.33 + 0.1
     assert params.shape == policy.get_params().shape and np.all(np.isfinite(params))
+
+
+def test_mean_step_in_blocks_is_the_model_mean_of_every_input(monkeypatch):
+    """mean_step over more inputs than a block (here blocks of 7 for 100 inputs, the last one
+    short) returns x + the model's mean for every input, in order."""
+    import pilco_agent.rollout.plan as plan_mod
+    monkeypatch.setattr(plan_mod, "PLAN_BLOCK", 7)
+    calls = []
+
+    class Counting(TruePendulumMean):
+        def predict_mean(self, X):
+            calls.append(len(X))
+            return super().predict_mean(X)
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.uniform(-8, 8, 100), rng.uniform(-np.pi, np.pi, 100)])
+    u = rng.uniform(-2.5, 2.5, (100, 1))
+    got = mean_step(Counting(), StateLayout.default(2, 1, [1]))(x, u)
+    assert calls == [7] * 14 + [2]
+    np.testing.assert_allclose(got, true_pendulum_step(x, u), rtol=1e-12, atol=1e-12)
 
 
 def test_follow_plan_puts_centres_on_the_plan_and_targets_its_actions():
