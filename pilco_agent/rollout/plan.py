@@ -38,7 +38,7 @@ MAX_PLAN_STATE_DIM = 2
 MAX_PLAN_ACTION_DIM = 2
 #: model inputs per ``predict_mean`` call of a plan (the grid has ~700k): small enough that a
 #: model's temporaries ([training points, block] for a GP, [units, block] for PBP) stay in cache;
-#: 1000 makes the pendulum's guided start 1.7x faster than 20000 (``benchmarks/bench_plan.py``)
+#: 1000 makes the pendulum's guided start 1.5x faster than 20000 (``benchmarks/bench_plan.py``)
 PLAN_BLOCK = 1_000
 
 
