@@ -189,6 +189,29 @@ def test_pendulum_v1_cos_sin_observations_without_angle_dims():
     assert u.shape == (1,) and abs(u[0]) <= 2.0
 
 
+def test_starts_spread_beyond_an_undeclared_planning_start_warn_once():
+    """Pendulum-v1 starts anywhere on the circle: with no declared start the agent plans from
+    the starts' mean with std 0.1 and says once that the starts spread far beyond it; a
+    declared start and start_distribution='observed' say nothing."""
+    kw = dict(cost="saturating", cost_kwargs={"target": [1.0, 0.0, 0.0], "width": 0.5},
+              n_random_trials=3, horizon=4, trial_steps=5, policy_kwargs={"n_basis": 3},
+              **FAST, seed=0)
+    a = PilcoAgent("rbf", gym.make("Pendulum-v1"), **kw)
+    a.learn(n_iterations=0)                               # the three random trials only
+    with pytest.warns(UserWarning, match=r"starts spread far beyond.*x2 \(std"):
+        m0, S0 = a.start_distribution()
+    np.testing.assert_allclose(m0, a.buffer.starts().mean(axis=0))
+    np.testing.assert_allclose(S0, 1e-2 * np.eye(3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        a.start_distribution()                            # once per agent
+        for extra in ({"start_distribution": "observed"},
+                      {"initial_mean": np.zeros(3), "initial_cov": np.eye(3)}):
+            b = PilcoAgent("rbf", gym.make("Pendulum-v1"), **kw, **extra)
+            b.learn(n_iterations=0)
+            b.start_distribution()
+
+
 def test_mountain_car_continuous_runs_with_a_user_cost_and_action_repeat():
     env = gym.make("MountainCarContinuous-v0")                  # 999 steps, no TaskSpec
     kw = dict(cost="saturating", cost_kwargs={"target": [0.45, 0.0], "width": 0.3}, **FAST,

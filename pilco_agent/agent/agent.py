@@ -371,13 +371,32 @@ class PilcoAgent:
         D = self.layout.state_dim
         if self.settings["start_distribution"] == "observed":
             return observed_start(self.buffer.starts(), D)
-        if self.start_mean is not None:
-            m0 = self.start_mean
-        else:
-            starts = self.buffer.starts()
-            m0 = starts.mean(axis=0) if len(starts) else np.zeros(D)
         S0 = self.start_cov if self.start_cov is not None else 1e-2 * np.eye(D)
+        if self.start_mean is not None:
+            return self.start_mean, S0
+        starts = self.buffer.starts()
+        m0 = starts.mean(axis=0) if len(starts) else np.zeros(D)
+        self._warn_wide_starts(starts, S0)
         return m0, S0
+
+    def _warn_wide_starts(self, starts, S0) -> None:
+        """One ``UserWarning`` per agent when the observed starts spread beyond 3 standard
+        deviations of the undeclared planning start ``N(mean of starts, S0)``: planning from one
+        point then ignores where the env really starts (e.g. ``Pendulum-v1``'s start anywhere
+        on the circle, whose mean is no state at all)."""
+        if getattr(self, "_wide_starts_warned", False) or len(starts) < 2:
+            return
+        spread = starts.std(axis=0, ddof=1)
+        wide = np.flatnonzero(spread > 3.0 * np.sqrt(np.diag(S0)))
+        if wide.size:
+            self._wide_starts_warned = True
+            names = ", ".join(f"{self.state_names[i]} (std {spread[i]:.2g})" for i in wide)
+            warnings.warn(f"the env's starts spread far beyond the planning start, which no "
+                          f"task declares (the mean of the observed starts with std "
+                          f"{np.sqrt(S0[wide[0], wide[0]]):.2g}): {names}; give the start "
+                          f"distribution (initial_mean / initial_cov), estimate it with "
+                          f"start_distribution='observed', or average over several "
+                          f"(extra_initial_states, thesis eq. 3.16)", UserWarning, stacklevel=3)
 
     def _starts(self):
         """What the objective averages over: one ``(m0, S0)`` or lists with the extra starts
