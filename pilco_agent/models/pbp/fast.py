@@ -34,7 +34,6 @@ from pilco_agent.models.pbp.maths import relu_moments_np
 
 __all__ = ["Plan", "backward", "forward", "moments"]
 
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _TINY = 1e-300
 
 

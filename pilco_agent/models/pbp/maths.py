@@ -125,9 +125,10 @@ def relu_moments(m, v):
 
 def relu_moments_np(m, v):
     """:func:`relu_moments` in plain numpy with one special function per element (``erfcx``;
-    ``ndtr`` and ``log_ndtr`` cost about 5x more), also returning what the fit and the fast
-    reverse mode need: ``(mean, var, var_raw, Phi(alpha), Phi(-alpha), phi(alpha), s, alpha)``,
-    ``var_raw`` the variance before its floor at 0.
+    the reference's two ``ndtr`` and one ``log_ndtr`` cost about 3x as much), also returning
+    what the fast reverse mode needs:
+    ``(mean, var, var_raw, Phi(alpha), Phi(-alpha), phi(alpha), s, alpha)``, ``var_raw`` the
+    variance before its floor at 0.
 
     With ``e = erfcx(|alpha| / sqrt 2)``: the smaller tail ``Phi(-|alpha|) = e exp(-alpha^2/2) / 2``
     (the larger is one minus it, accurate since it is at least 1/2), and the inverse Mills
