@@ -27,8 +27,14 @@ from pilco_agent.models.gp import GPModel
 from pilco_agent.models.pbp import PBPModel
 from pilco_agent.models.pbp.maths import ndtr, relu_moments, relu_moments_np
 from pilco_agent.policies import RBFPolicy
-from pilco_agent.rollout import StateLayout, plan
-from pilco_agent.rollout.plan import action_levels, guided_start, state_grid
+from pilco_agent.rollout import StateLayout
+from pilco_agent.rollout.plan import (
+    PLAN_BLOCK,
+    action_levels,
+    guided_start,
+    mean_step,
+    state_grid,
+)
 
 
 def pendulum_data(n: int, rng):
@@ -45,11 +51,6 @@ def pendulum_gp(X, Y) -> GPModel:
     return GPModel.from_hyperparameters(X, Y, lengthscales=[[5.0, 1.0, 1.0, 5.0]] * 2,
                                         signal_variance=[1.0, 0.5],
                                         noise_variance=[1e-4, 1e-5])
-
-
-def plan_mean(model, X, block: int) -> np.ndarray:
-    """The model's mean at ``X`` in blocks of ``block`` inputs, as the plan calls it."""
-    return np.concatenate([model.predict_mean(X[i:i + block]) for i in range(0, len(X), block)])
 
 
 def median_time(fn, repeats: int) -> float:
@@ -75,7 +76,8 @@ def main(argv=None) -> int:
     grid = state_grid(visited, layout.angle_dims)
     levels = action_levels([2.5], 9)
     pts = grid.points
-    X = layout.model_point(np.repeat(pts, len(levels), axis=0), np.tile(levels, (len(pts), 1)))
+    x_all, u_all = np.repeat(pts, len(levels), axis=0), np.tile(levels, (len(pts), 1))
+    X = layout.model_point(x_all, u_all)
     t_mean = median_time(lambda: model.predict_mean(X), args.repeats)
     t_full = median_time(lambda: model.predict(X), args.repeats)
     np.testing.assert_allclose(model.predict_mean(X[:1000]), model.predict(X[:1000])[0],
@@ -84,16 +86,14 @@ def main(argv=None) -> int:
                           weights=[[0, 0, 1.0, 0], [0, 0, 0, 1.0]])
     policy = RBFPolicy(3, 1, 2.5, n_basis=20)
     policy.initialize(rng)
-    t_start = median_time(lambda: guided_start(model, policy, cost, layout, np.zeros(2), 60,
-                                               visited), args.repeats)
-    block = plan.PLAN_BLOCK
-    plan.PLAN_BLOCK = 20_000
-    t_start_old = median_time(lambda: guided_start(model, policy, cost, layout, np.zeros(2), 60,
-                                                   visited), args.repeats)
-    plan.PLAN_BLOCK = block
+    block = PLAN_BLOCK
+    t_start, t_start_old = (
+        median_time(lambda b=b: guided_start(model, policy, cost, layout, np.zeros(2), 60,
+                                             visited, block=b), args.repeats)
+        for b in (block, 20_000))
 
     pbp = PBPModel(epochs=20, seed=0).fit(*data)
-    t_pbp = {b: median_time(lambda b=b: plan_mean(pbp, X, b), args.repeats)
+    t_pbp = {b: median_time(lambda b=b: mean_step(pbp, layout, b)(x_all, u_all), args.repeats)
              for b in (20_000, block)}
     m = rng.uniform(-3, 3, (2, 50, block))
     v = rng.uniform(0.1, 2.0, (2, 50, block))

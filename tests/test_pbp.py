@@ -436,8 +436,8 @@ def test_numpy_relu_moments_against_mpmath_and_the_reference():
         if x > -30:       # the mean and variance of max(a, 0) vanish faster than x86 doubles
             mean = X * mp.ncdf(X) + mp.npdf(X)
             second = (X * X + 1) * mp.ncdf(X) + X * mp.npdf(X)
-            assert mb[i] == pytest.approx(float(mean), rel=1e-10, abs=1e-300), x
-            assert vb[i] == pytest.approx(float(second - mean * mean), rel=1e-7,
+            assert mb[i] == pytest.approx(float(mean), rel=1e-12, abs=1e-300), x
+            assert vb[i] == pytest.approx(float(second - mean * mean), rel=1e-9,
                                           abs=1e-12 * float(second)), x
     rng = np.random.default_rng(3)
     # |alpha| < 6 here: further left both forms lose ~alpha^2 eps in the mean's cancellation

@@ -182,6 +182,10 @@ def test_mean_step_in_blocks_is_the_model_mean_of_every_input(monkeypatch):
     got = mean_step(Counting(), StateLayout.default(2, 1, [1]))(x, u)
     assert calls == [7] * 14 + [2]
     np.testing.assert_allclose(got, true_pendulum_step(x, u), rtol=1e-12, atol=1e-12)
+    calls.clear()
+    explicit = mean_step(Counting(), StateLayout.default(2, 1, [1]), block=40)(x, u)
+    assert calls == [40, 40, 20]
+    np.testing.assert_array_equal(explicit, got)
 
 
 def test_follow_plan_puts_centres_on_the_plan_and_targets_its_actions():

@@ -272,6 +272,7 @@ class PilcoAgent:
         self.state_names: list[str] = []
         self.start_mean = self.start_cov = None
         self.extra_starts: list[tuple[np.ndarray, np.ndarray]] = []
+        self._wide_starts_warned = False      # _warn_wide_starts has spoken
         self.iteration = 0
         self.done = False
         self.J_prev: float | None = None
@@ -384,7 +385,7 @@ class PilcoAgent:
         deviations of the undeclared planning start ``N(mean of starts, S0)``: planning from one
         point then ignores where the env really starts (e.g. ``Pendulum-v1``'s start anywhere
         on the circle, whose mean is no state at all)."""
-        if getattr(self, "_wide_starts_warned", False) or len(starts) < 2:
+        if self._wide_starts_warned or len(starts) < 2:
             return
         spread = starts.std(axis=0, ddof=1)
         wide = np.flatnonzero(spread > 3.0 * np.sqrt(np.diag(S0)))

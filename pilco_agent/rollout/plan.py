@@ -216,14 +216,14 @@ def follow_plan(policy, layout: StateLayout, params, states, actions, cost,
     return policy.pack(Z, np.where(near[None, :], current, target), np.asarray(log_ell))
 
 
-def mean_step(model, layout: StateLayout):
+def mean_step(model, layout: StateLayout, block: int | None = None):
     """``step(x [n, D], u [n, U]) -> x + model mean of the change [n, D]``, the model's mean
-    called in blocks of :data:`PLAN_BLOCK` inputs (bounded memory whatever its predict
-    builds)."""
+    called in blocks of ``block`` inputs (default :data:`PLAN_BLOCK`; bounded memory whatever
+    its predict builds)."""
     def step(x, u):
+        b = PLAN_BLOCK if block is None else int(block)
         X = layout.model_point(x, u)
-        return x + np.concatenate([model.predict_mean(X[i:i + PLAN_BLOCK])
-                                   for i in range(0, len(X), PLAN_BLOCK)])
+        return x + np.concatenate([model.predict_mean(X[i:i + b]) for i in range(0, len(X), b)])
     return step
 
 
@@ -236,7 +236,7 @@ def guided_start_fits(policy, layout: StateLayout) -> bool:
 
 
 def guided_start(model, policy, cost, layout: StateLayout, m0, horizon: int, visited,
-                 n_levels: int = 9, near_cost: float = 0.2):
+                 n_levels: int = 9, near_cost: float = 0.2, block: int | None = None):
     """``(params, plan_J)``: a start for the policy search that follows the best plan of the
     model's mean from ``m0 [D]`` over ``horizon`` steps (:func:`value_iteration` on
     :func:`state_grid` of the ``visited [n, D]`` states, :func:`follow_plan` from the policy's
@@ -248,7 +248,7 @@ def guided_start(model, policy, cost, layout: StateLayout, m0, horizon: int, vis
                          f"dimensions, got a {type(policy).__name__} with "
                          f"{layout.state_dim} and {layout.action_dim}")
 
-    step = mean_step(model, layout)
+    step = mean_step(model, layout, block)
     grid = state_grid(visited, layout.angle_dims)
     levels = action_levels(policy.u_max, n_levels)
     V = value_iteration(step, cost, grid, levels, horizon)
