@@ -25,3 +25,17 @@ def test_example_runs_without_iterations(name, tmp_path):
         args += ["--out", str(tmp_path)]
     done = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_cart_double_pendulum_example_resumes_from_its_checkpoint(tmp_path):
+    """A second run with the same --out loads the saved agent instead of starting over (its
+    random trial is not repeated)."""
+    script = [sys.executable, str(ROOT / "examples" / "cart_double_pendulum.py"),
+              "--iterations", "0", "--out", str(tmp_path)]
+    first = subprocess.run(script, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "resuming" not in first.stdout
+    assert (tmp_path / "checkpoint.zip").exists()
+    again = subprocess.run(script, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "resuming from" in again.stdout and "0 iterations and 100 env steps done" in again.stdout
