@@ -8,9 +8,12 @@ trials of 4 s = 60 s): Kaplan-Meier median and quartiles
 over seeds, and the success rate with its bootstrap interval. Then what the records say of the
 runs that need a look: the planned J (the model's predicted return) per iteration of each run
 that never succeeded, and the runs whose policy search backed off from a non-finite objective.
+Also the same median counting the successful trial (``with its trial``), the median wall clock
+per run, and (``--plot PATH``) the fraction of runs solved against interaction, one step per
+first success (a run that never succeeded never steps).
 
     python benchmarks/summarise_agent_seeds.py benchmarks/results/cartpole_heldout_s12.jsonl.gz \
-        --censor-before 60
+        --censor-before 60 [--plot cartpole.png]
 """
 from __future__ import annotations
 
@@ -46,11 +49,42 @@ def censored_before(records: list[dict], censor_before: float):
     return np.array(times), np.array(observed)
 
 
+def with_trial(records: list[dict], times, observed):
+    """``times [n]`` with each solved run's successful trial added (its
+    ``interaction_s_to_success``); the censored runs are unchanged."""
+    return np.array([float(r["interaction_s_to_success"]) if ok else t
+                     for r, t, ok in zip(records, times, observed, strict=True)])
+
+
+def plot_solved(times, observed, budget: float, path: str, title: str) -> None:
+    """Step curve of the fraction of runs solved against the interaction before their first
+    successful trial, up to ``budget`` seconds (all runs share one censoring time, so this is
+    one minus the Kaplan-Meier survival curve)."""
+    from pilco_agent.plots import pyplot
+    plt = pyplot()
+    solved = np.sort(times[observed])
+    n = len(times)
+    x = np.concatenate([[0.0], solved, [budget]])
+    y = np.concatenate([[0.0], np.arange(1, len(solved) + 1) / n, [len(solved) / n]])
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    ax.step(x, y, where="post")
+    ax.set_xlim(0, budget)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("interaction before the first successful trial (s)")
+    ax.set_ylabel(f"fraction of {n} runs solved")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("records", help="a bench_agent_seeds.py --out file (.jsonl or .jsonl.gz)")
     p.add_argument("--censor-before", type=float, required=True,
                    help="seconds of interaction a failed run's last policy was learned from")
+    p.add_argument("--plot", default=None, help="save the fraction solved against interaction")
     a = p.parse_args(argv)
     records = load(a.records)
     t, ev = censored_before(records, a.censor_before)
@@ -64,12 +98,24 @@ def main(argv=None) -> int:
     print(f"interaction before the first successful trial, failures censored at "
           f"{a.censor_before:g} s: Kaplan-Meier median {fmt(km['median'])} (95% bootstrap "
           f"interval {fmt(lo)} to {fmt(hi)}), quartiles {fmt(km['q25'])} to {fmt(km['q75'])}")
+    km_with = km_quantiles(with_trial(records, t, ev), ev)
+    print(f"with its trial: Kaplan-Meier median {fmt(km_with['median'])}, quartiles "
+          f"{fmt(km_with['q25'])} to {fmt(km_with['q75'])}")
+    walls = [r["wall_clock_s"] for r in records
+             if np.isfinite(r.get("wall_clock_s", np.nan))]
+    if walls:
+        print(f"wall clock per run: median {np.median(walls) / 60:.1f} min, longest "
+              f"{max(walls) / 60:.1f} min ({len(walls)} runs)")
     for r in records:
         if not r.get("success") and r.get("predicted_returns"):
             print(f"seed {r['seed']} never succeeded; planned J per iteration "
                   f"{np.round(r['predicted_returns'], 1).tolist()}")
     backoffs = {r["seed"]: r["nan_backoffs"] for r in records if r.get("nan_backoffs")}
     print(f"line-search back-offs from a non-finite objective (seed: count): {backoffs or 'none'}")
+    if a.plot:
+        plot_solved(t, ev, a.censor_before, a.plot,
+                    f"{records[0].get('env', '')}: {int(ev.sum())}/{len(records)} solved")
+        print(f"figure: {a.plot}")
     return 0
 
 

@@ -26,6 +26,25 @@ def test_heldout_cartpole_figures_recomputed(capsys):
     assert "rate 0.90, 95% bootstrap interval 0.75-1.00" in out
     assert "(seed: count): {25: 17, 37: 1, 38: 3, 39: 33}" in out
     assert "seed 27 never succeeded" in out and "seed 36 never succeeded" in out
+    # the successful trial added: every solved run's 4 s trial, so the median moves by 4 s
+    assert "with its trial: Kaplan-Meier median 32.0 s, quartiles 20.0 s to 36.0 s" in out
+    assert "wall clock per run: median 8.8 min, longest 32.0 min (20 runs)" in out
+
+
+def test_plot_of_the_fraction_solved_is_written(tmp_path, capsys):
+    path = tmp_path / "solved.png"
+    assert sas.main([str(HELDOUT), "--censor-before", "60", "--plot", str(path)]) == 0
+    assert f"figure: {path}" in capsys.readouterr().out
+    assert path.stat().st_size > 5000 and path.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_with_trial_leaves_the_censored_runs_alone():
+    recs = [{"seed": 0, "success": True, "interaction_s_before_success": 8.0,
+             "interaction_s_to_success": 12.0},
+            {"seed": 1, "success": False, "interaction_s_before_success": None,
+             "interaction_s_to_success": None}]
+    t, ev = sas.censored_before(recs, 60.0)
+    np.testing.assert_array_equal(sas.with_trial(recs, t, ev), [12.0, 60.0])
 
 
 def test_failures_are_censored_not_dropped():
