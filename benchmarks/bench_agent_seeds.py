@@ -64,20 +64,20 @@ def _run_one(seed, dynamics, dynamics_kwargs, iterations, agent_kwargs, stop_aft
         stop = None
         if stop_after_success is not None:
             def stop(agent, record):
-                first = next((r["iteration"] for r in agent.history if r["success"]), None)
-                return first is None or record["iteration"] < first + stop_after_success
+                first = agent.first_success()
+                return (first is None
+                        or record["iteration"] < first["iteration"] + stop_after_success)
         agent.learn(n_iterations=iterations, callback=stop)
         wall = time.perf_counter() - t0
     hist = agent.history
-    first = next((r for r in hist if r["success"]), None)
+    first = agent.first_success()
     return {
         "seed": seed, "env": env_id, "dynamics": dynamics, "dynamics_kwargs": dynamics_kwargs,
         "agent_kwargs": agent_kwargs, "iterations": iterations,
         "success": first is not None,
         "first_success_iteration": None if first is None else first["iteration"],
-        "interaction_s_to_success": None if first is None else first["timesteps"] * agent.dt,
-        "interaction_s_before_success": None if first is None else
-        (first["timesteps"] - first["trial_steps"]) * agent.dt,
+        "interaction_s_to_success": None if first is None else first["seconds_with_trial"],
+        "interaction_s_before_success": None if first is None else first["seconds_before"],
         "final_success": bool(hist[-1]["success"]),
         "trial_returns": [r["trial_return"] for r in hist],
         "predicted_returns": [r["predicted_return"] for r in hist],

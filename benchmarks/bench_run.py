@@ -75,12 +75,12 @@ def run_one(seed: int, config: str, iterations: int, dynamics: str | None,
         search.set_n_jobs(None)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     hist = agent.history
-    first = next((r for r in hist if r["success"]), None)
+    first = agent.first_success()
     return {"seed": seed, "config": config, "dynamics": type(agent.model).__name__,
             "wall_s": wall, "cpu_s": cpu, "load_start": load0, "load_end": os.getloadavg()[0],
             "success": first is not None,
             "first_success_iteration": None if first is None else first["iteration"],
-            "interaction_s_to_success": None if first is None else first["timesteps"] * agent.dt,
+            "interaction_s_to_success": None if first is None else first["seconds_with_trial"],
             "n": [r["n_data"] - r["trial_steps"] for r in hist],
             "horizon": [r["horizon"] for r in hist],
             "fit_s": [r["seconds_fit"] for r in hist],

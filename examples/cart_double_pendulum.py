@@ -41,13 +41,13 @@ def main():
                 checkpoint_dir=args.out)
     minutes = (time.perf_counter() - start) / 60
 
-    first = next((r for r in agent.history if r["success"]), None)
+    first = agent.first_success()
     if first is None:
         print(f"not solved in {len(agent.history)} iterations ({minutes:.1f} min this run)")
     else:
-        learned_from = (first["timesteps"] - first["trial_steps"]) * agent.dt
         print(f"solved at learning iteration {first['iteration']}: its policy learned from "
-              f"{learned_from:.1f} s of interaction; wall clock {minutes:.1f} min this run")
+              f"{first['seconds_before']:.1f} s of interaction; wall clock {minutes:.1f} min "
+              f"this run")
     agent.save(checkpoint)   # also after the random trial alone, so a rerun never repeats it
     if agent.history:
         figure = os.path.join(args.out, "cart_double_pendulum_learning.png")

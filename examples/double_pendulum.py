@@ -27,13 +27,12 @@ def main():
     agent.learn(n_iterations=args.iterations)
     minutes = (time.perf_counter() - start) / 60
 
-    first = next((r for r in agent.history if r["success"]), None)
+    first = agent.first_success()
     if first is None:
         print(f"not solved in {args.iterations} iterations ({minutes:.1f} min)")
     else:
-        learned_from = (first["timesteps"] - first["trial_steps"]) * agent.dt
         print(f"solved at learning iteration {first['iteration']}: its policy learned from "
-              f"{learned_from:.1f} s of interaction; wall clock {minutes:.1f} min")
+              f"{first['seconds_before']:.1f} s of interaction; wall clock {minutes:.1f} min")
     agent.save(os.path.join(args.out, "double_pendulum_agent.zip"))
 
 

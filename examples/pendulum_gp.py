@@ -29,14 +29,13 @@ def main():
                 checkpoint_dir=os.path.join(args.out, "checkpoints"))
     minutes = (time.perf_counter() - start) / 60
 
-    first = next((r for r in agent.history if r["success"]), None)
+    first = agent.first_success()
     if first is None:
         print(f"not solved in {args.iterations} iterations ({minutes:.1f} min)")
     else:
-        learned_from = (first["timesteps"] - first["trial_steps"]) * agent.dt
         print(f"solved: first successful trial at learning iteration {first['iteration']}, its "
-              f"policy learned from {learned_from:.1f} s of interaction "
-              f"({first['timesteps'] * agent.dt:.1f} s with that trial); wall clock "
+              f"policy learned from {first['seconds_before']:.1f} s of interaction "
+              f"({first['seconds_with_trial']:.1f} s with that trial); wall clock "
               f"{minutes:.1f} min for {agent.iteration} iterations")
     agent.save(os.path.join(args.out, "pendulum_gp_agent.zip"))
     if agent.history:   # figures of the learned trials (none with --iterations 0)

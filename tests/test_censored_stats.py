@@ -213,11 +213,12 @@ def test_pilco_is_evaluated_after_the_trial_whose_data_reach_a_grid_point():
     sched = _FakeSchedule()
     cb = pilco_eval_callback(sched, 0.0, grid=EvalGrid(40, 80, 120))
     agent = _FakePilco()
-    for _ in range(6):      # trained on 40, 80, ..., 240 steps before each trial
+    for _ in range(6):      # trained on 40, 80, ..., 240 env steps before each trial
         agent.num_timesteps += 40
         agent.n_trials += 1
         agent.iteration += 1
-        cb.on_iteration_end(agent, {"trial_steps": 40})
+        # with action_repeat=2: 20 agent steps, 40 env steps; the clock counts env steps
+        cb.on_iteration_end(agent, {"trial_steps": 20, "trial_env_steps": 40})
     cb.on_training_end(agent)      # the last iteration (240) was off the grid: evaluated now
     assert [c[0] for c in sched.calls] == [40, 80, 200, 240]
     assert [c[2]["iteration"] for c in sched.calls] == [1, 2, 5, 6]
@@ -227,7 +228,7 @@ def test_pilco_is_evaluated_after_the_trial_whose_data_reach_a_grid_point():
     agent = _FakePilco()
     for _ in range(3):
         agent.num_timesteps += 40
-        cb.on_iteration_end(agent, {"trial_steps": 40})
+        cb.on_iteration_end(agent, {"trial_steps": 40, "trial_env_steps": 40})
     cb.on_training_end(agent)
     assert [c[0] for c in every.calls] == [40, 80, 120]
 

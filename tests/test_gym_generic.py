@@ -406,3 +406,20 @@ def test_inverted_pendulum_v5_one_short_iteration(inverted_pendulum):
     assert a.num_timesteps == len(a.buffer)
     u, _ = a.predict(env.reset(seed=0)[0])
     assert u.shape == (1,) and abs(u[0]) <= 3.0
+
+
+def test_first_success_counts_env_time_with_action_repeat():
+    """Interaction seconds are env steps x (dt / action_repeat): with k = 3 a 4-agent-step trial
+    is 12 env steps of 0.1 s, so the trial itself is 1.2 s, not 4 x 0.3 x 3."""
+    task = TaskSpec(dt=0.1, horizon=12, cost="saturating",
+                    cost_kwargs={"target": [0.0, 0.0], "width": 1.0})
+    a = PilcoAgent("linear", integrator(), task=task, action_repeat=3, **FAST, seed=3)
+    assert a.first_success() is None
+    a.learn(n_iterations=2)
+    assert a.first_success() is None          # no success measure: nothing succeeded
+    a.history[1]["success"] = True            # as if the second learning trial had succeeded
+    first = a.first_success()
+    assert first["iteration"] == a.history[1]["iteration"]
+    # random trial + 2 learning trials of 12 env steps each = 36 env steps = 3.6 s
+    assert first["seconds_with_trial"] == pytest.approx(3.6)
+    assert first["seconds_before"] == pytest.approx(2.4)

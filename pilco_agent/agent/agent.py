@@ -292,6 +292,21 @@ class PilcoAgent:
         """Whether any trial so far met the task's success measure."""
         return any(r.get("success") for r in self.history)
 
+    def first_success(self) -> dict | None:
+        """The first successful trial of :attr:`history`, or ``None`` if none succeeded:
+        ``{"iteration", "seconds_before", "seconds_with_trial"}``, the seconds of interaction
+        (env time, random trials included) the successful policy was learned from, and with its
+        own trial. Counted in env steps of ``dt / action_repeat`` s (a record written before
+        ``trial_env_steps`` existed counts its agent steps, the same at ``action_repeat=1``)."""
+        first = next((r for r in self.history if r.get("success")), None)
+        if first is None:
+            return None
+        env_dt = self.dt / self.settings["action_repeat"]
+        trial = int(first.get("trial_env_steps", first["trial_steps"]))
+        return {"iteration": int(first["iteration"]),
+                "seconds_before": (int(first["timesteps"]) - trial) * env_dt,
+                "seconds_with_trial": int(first["timesteps"]) * env_dt}
+
     @property
     def n_trials(self) -> int:
         return 0 if self.buffer is None else self.buffer.n_trials

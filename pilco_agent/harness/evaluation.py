@@ -212,7 +212,8 @@ def pilco_eval_callback(schedule: EvalSchedule, t_start: float, on_iteration=Non
         def on_iteration_end(self, agent, record):
             if on_iteration is not None:
                 on_iteration(agent, record)
-            trained_on = agent.num_timesteps - int(record["trial_steps"])
+            # env steps (the grid's clock), not agent steps: they differ with action_repeat
+            trained_on = agent.num_timesteps - int(record["trial_env_steps"])
             if clock is None or clock.due(trained_on):
                 self._evaluate(agent, trained_on, agent.iteration)
                 self.pending = None
