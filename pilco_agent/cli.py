@@ -283,6 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
                                               "repeatable, e.g. sac-hur=5000")
     p.add_argument("--pilco-kwargs", type=lambda s: _json_arg(s, "--pilco-kwargs"), default={},
                    help='PilcoAgent settings for every model, e.g. \'{"opt_max_iter": 30}\'')
+    p.add_argument("--ablation", action="append", default=[], metavar="MODEL:SETTING=VALUE",
+                   help="a model with one setting changed, repeatable, e.g. gp:opt_restarts=0; "
+                        "run on the first --trials seeds, paired with the model by seed in "
+                        "OUT/ablation.md")
     p.add_argument("--pilco-revision", type=int, choices=sorted(PILCO_REVISION_SETTINGS),
                    default=PILCO_REVISION,
                    help=f"the revision of the PILCO defaults to run (default {PILCO_REVISION}; "
@@ -461,7 +465,8 @@ def _cmd_reproduce(args) -> int:
                     scheduler=args.scheduler, grid={"n": args.grid}, eval_seed=args.eval_seed,
                     sb3_trials=args.sb3_trials, report_only=args.report_only,
                     first_seed=args.first_seed, agent_trials=dict(args.agent_trials),
-                    sb3_budgets=dict(args.agent_budget), pilco_revision=args.pilco_revision)
+                    sb3_budgets=dict(args.agent_budget), pilco_revision=args.pilco_revision,
+                    ablations=args.ablation)
     print(f"wrote {len(out['files'])} files to {args.out}/ (report: "
           f"{os.path.join(args.out, 'report.md')})")
     return 0

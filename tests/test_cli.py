@@ -122,9 +122,9 @@ def test_reproduce_quick(tmp_path, capsys):
     args = ["reproduce", "--trials", "1", "--iterations", "2", "--out", str(out),
             "--models", "gp", "--sb3", "", "--eval-episodes", "1", "--grid", "5",
             "--pilco-kwargs", PILCO_KW, "--dynamics-kwargs", "gp=" + GP_KW,
-            "--backend", "serial"]
+            "--ablation", "gp:opt_restarts=0", "--backend", "serial"]
     assert main(args) == 0
-    expected = ["table_4_1.md", "table_4_2.md", "report.md", "results.jsonl",
+    expected = ["table_4_1.md", "table_4_2.md", "report.md", "results.jsonl", "ablation.md",
                 "fig_4_1_true_phase_portrait.png", "fig_4_2_phase_portraits_P1.png",
                 "fig_4_3_phase_errors_P1.png", "fig_4_4_phase_portraits_P2.png",
                 "fig_4_5_phase_errors_P2.png", "learning_curves.png",
@@ -137,7 +137,13 @@ def test_reproduce_quick(tmp_path, capsys):
     assert "-0.2175 / 0.0038" in t41[2]
     t42 = (out / "table_4_2.md").read_text()
     assert "| gp | P = 2 iterations" in t42 and "1.00 / 8.19 s / 15.02" in t42
-    assert "Table 4.2" in (out / "report.md").read_text()
+    assert "gp-opt_restarts-0" not in t42 and "gp-opt_restarts-0" not in "\n".join(t41)
+    ablation = (out / "ablation.md").read_text().splitlines()
+    assert ablation[2].startswith("| gp-opt_restarts-0 | gp | 1 | ")
+    report = (out / "report.md").read_text()
+    assert "Table 4.2" in report and "## Ablations" in report
+    runs = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert sorted(r["agent"] for r in runs) == ["gp", "gp-opt_restarts-0"]
 
 
 @pytest.mark.slow  # every model and SB3 baseline, two seeds: about 6 minutes on 2 cores

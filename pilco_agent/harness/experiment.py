@@ -65,7 +65,9 @@ class AgentSpec:
     PILCO only, learning iterations instead of a step budget; ``eval_every``: steps between
     evaluations for SB3, with PILCO after every trial (default: the experiment's; ``None``
     there: the common grid); ``name``: label in tables (default: kind);
-    ``seeds``: this agent's seeds (default: the experiment's), e.g. fewer for a costly agent.
+    ``seeds``: this agent's seeds (default: the experiment's), e.g. fewer for a costly agent;
+    ``variant_of``: the label of the agent this one varies by one setting (an ablation; the
+    reports pair the two by seed). Not part of a run's key.
     """
 
     kind: str
@@ -75,6 +77,7 @@ class AgentSpec:
     eval_every: int | None = None
     name: str | None = None
     seeds: tuple | None = None
+    variant_of: str | None = None
 
     def __post_init__(self):
         check_kind(self.kind)

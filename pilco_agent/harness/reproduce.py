@@ -17,28 +17,35 @@ the harness (:mod:`~pilco_agent.harness.experiment`, resumable results in
   every agent needed to reach the GP agent's success rate, as a ratio to the GP's;
 * ``cost_trajectories_{model}.png`` (figures 4.12-4.13): first and last predicted cost with
   2-sigma bands against the real trial;
-* ``learning_curves.png`` and ``report.md`` (everything next to the thesis' numbers).
+* ``learning_curves.png`` and ``report.md`` (everything next to the thesis' numbers);
+* ``ablation.md`` when ablation variants are given (``ablations``: a model with one setting
+  changed, run on the same seeds and paired with it by seed).
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 
 import numpy as np
 
 from pilco_agent import registry
+from pilco_agent.agent.state import check_setting
 from pilco_agent.harness.agents import PILCO_PREFIX, SB3_KINDS, is_pilco
 from pilco_agent.harness.experiment import PILCO_REVISION, AgentSpec, Experiment, run_experiment
 from pilco_agent.harness.metrics import (
     CENSORED_LEGEND,
     aggregate,
+    bootstrap_ci,
     ci_cell,
     fmt,
     interaction_ratio,
     km_cell,
     learning_curve,
     ratio_ci,
+    run_summary,
     seconds_to_reach,
+    time_to_success,
 )
 
 #: reproduction groups of models: the thesis' BNN is run with both PBP propagations
@@ -93,6 +100,34 @@ def parse_sb3(names) -> list[str]:
     return out
 
 
+def parse_ablations(specs) -> list[tuple[str, str, object]]:
+    """``["MODEL:SETTING=VALUE", ...]`` (or ``(model, setting, value)`` tuples) ->
+    ``[(model, setting, value)]``: a PILCO model run with one agent setting changed (the value
+    read as JSON, else as a word, and checked as the setting)."""
+    out = []
+    for spec in specs or ():
+        if isinstance(spec, str):
+            model, sep, rest = spec.partition(":")
+            setting, eq, text = rest.partition("=")
+            if not (sep and eq and model.strip() and setting.strip() and text.strip()):
+                raise ValueError(f"an ablation is MODEL:SETTING=VALUE (e.g. gp:opt_restarts=0), "
+                                 f"got {spec!r}")
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError:
+                value = text.strip()
+            model, setting = model.strip(), setting.strip()
+        else:
+            model, setting, value = spec
+        out.append((model, setting, check_setting(setting, value)))
+    return out
+
+
+def ablation_label(model: str, setting: str, value) -> str:
+    """The label of an ablation variant, e.g. ``gp-opt_restarts-0``."""
+    return f"{model}-{setting}-{value if isinstance(value, str) else json.dumps(value)}"
+
+
 def snapshot_iterations(P: int) -> list[int]:
     return sorted({1, math.ceil(P / 2), int(P)})
 
@@ -120,7 +155,7 @@ def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations
                      sb3_budget=20_000, eval_every=None, eval_episodes=10, pilco_kwargs=None,
                      dynamics_kwargs=None, sb3_kwargs=None, first_seed=0, grid=None,
                      eval_seed=10_000, sb3_trials=None, agent_trials=None, sb3_budgets=None,
-                     pilco_revision=PILCO_REVISION):
+                     pilco_revision=PILCO_REVISION, ablations=None):
     """The :class:`Experiment` of :func:`reproduce` (see there for the arguments)."""
     dynamics_kwargs = dict(dynamics_kwargs or {})
     sb3_kwargs = dict(sb3_kwargs or {})
@@ -129,7 +164,14 @@ def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations
             or first_seed < 0:
         raise ValueError(f"first_seed must be a non-negative integer, got {first_seed!r}")
     first_seed = int(first_seed)
-    counts = _per_agent(agent_trials, "agent_trials", pilco_labels + sb3_labels,
+    variants = parse_ablations(ablations)
+    for model, _, _ in variants:
+        if model not in pilco_labels:
+            raise ValueError(f"an ablation varies {model!r}, which is not a model of this "
+                             f"assessment ({', '.join(pilco_labels) or 'none'})")
+    variant_labels = [ablation_label(*v) for v in variants]
+    counts = _per_agent(agent_trials, "agent_trials",
+                        pilco_labels + sb3_labels + variant_labels,
                         _positive_int("the number of seeds"))
     budgets = _per_agent(sb3_budgets, "sb3_budgets", sb3_labels,
                          _positive_int("the SB3 budget"))
@@ -149,6 +191,11 @@ def build_experiment(trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iterations
             kw["dynamics_kwargs"] = dk
         agents.append(AgentSpec(PILCO_PREFIX + label, kw, n_iterations=int(iterations),
                                 name=label, seeds=seeds_of(label, None)))
+    base = {a.label: a for a in agents}
+    for (model, setting, value), label in zip(variants, variant_labels, strict=True):
+        agents.append(AgentSpec(base[model].kind, {**base[model].kwargs, setting: value},
+                                n_iterations=int(iterations), name=label,
+                                seeds=seeds_of(label, None), variant_of=model))
     for name in sb3_labels:
         agents.append(AgentSpec(name, dict(sb3_kwargs.get(name, {})),
                                 budget=budgets.get(name, int(sb3_budget)),
@@ -167,7 +214,8 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
               dynamics_kwargs=None, sb3_kwargs=None, backend="joblib", n_jobs=2,
               scheduler=None, client=None, progress=True, grid=None,
               eval_seed=10_000, sb3_trials=None, report_only=False, first_seed=0,
-              agent_trials=None, sb3_budgets=None, pilco_revision=PILCO_REVISION) -> dict:
+              agent_trials=None, sb3_budgets=None, pilco_revision=PILCO_REVISION,
+              ablations=None) -> dict:
     """Run (or resume) the assessment and write every table, figure and the report.
 
     ``trials`` seeds per agent (``first_seed``, ``first_seed + 1``, ...; choose seeds no
@@ -187,7 +235,11 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
     ``sb3_trials``: seeds per SB3 agent (default ``trials``; SB3 runs cost far more wall clock
     than PILCO's on a small machine); ``report_only``: run nothing, write the outputs from the
     runs already in ``OUT/results.jsonl`` (the report says how many of the planned runs are
-    missing; e.g. while a sweep is still running, or to join sweeps run agent by agent).
+    missing; e.g. while a sweep is still running, or to join sweeps run agent by agent);
+    ``ablations``: ``["MODEL:SETTING=VALUE", ...]`` (e.g. ``"gp:opt_restarts=0"``), each a
+    variant of a model with one agent setting changed, labelled ``MODEL-SETTING-VALUE``, run
+    on the first ``trials`` seeds (or its ``agent_trials``) and reported in ``ablation.md``
+    paired with its model by seed (not in tables 4.1-4.2 or the figures).
     Returns ``{"files": [...], "aggregate": ..., "runs": [...]}``.
     """
     os.makedirs(out_dir, exist_ok=True)
@@ -195,7 +247,7 @@ def reproduce(out_dir, trials=3, models="gp,pbp,cp", sb3="sac,td3,ppo", iteratio
                            eval_episodes, pilco_kwargs, dynamics_kwargs, sb3_kwargs, grid=grid,
                            eval_seed=eval_seed, sb3_trials=sb3_trials, first_seed=first_seed,
                            agent_trials=agent_trials, sb3_budgets=sb3_budgets,
-                           pilco_revision=pilco_revision)
+                           pilco_revision=pilco_revision, ablations=ablations)
     results = os.path.join(out_dir, "results.jsonl")
     runs = run_experiment(exp, results, backend=backend, n_jobs=n_jobs, scheduler=scheduler,
                           client=client, progress=progress,
@@ -226,7 +278,7 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
         files.append(p)
         return p
 
-    pilco_labels = [a.label for a in exp.agents if is_pilco(a.kind)]
+    pilco_labels = _main_labels(exp)[0]
     by_agent = {a.label: [r for r in runs if r["agent"] == a.label] for a in exp.agents}
 
     # ---- the tables (written after the figures, as before)
@@ -277,7 +329,8 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
                          lambda p, d=d, m=m: plots.plot_cost_trajectories(
                              d["cost_initial"], d["cost_final"], p,
                              f"Initial and final predicted cost, {m}")))
-    curves = {a: learning_curve(rs) for a, rs in by_agent.items() if rs}
+    curves = {a: learning_curve(rs) for a, rs in by_agent.items()
+              if rs and a in pilco_labels + _main_labels(exp)[1]}
     figs.append(("learning_curves.png", lambda p: plots.plot_learning_curves(
         curves, p, "Success rate and J against seconds of interaction")))
     for name, draw in _iter_bar(figs, "figures", progress):
@@ -285,8 +338,13 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
 
     with open(path("table_4_2.md"), "w") as fh:
         fh.write(t42 + "\n\n" + ratio_md + "\n")
+    ablation_md = ablation_table(runs, exp)
+    if ablation_md:
+        with open(path("ablation.md"), "w") as fh:
+            fh.write(ablation_md + "\n")
 
-    report = _report(t41, t42, ratio_md, files, exp, P, runs, _missing_runs(exp, runs))
+    report = _report(t41, t42, ratio_md, files, exp, P, runs, _missing_runs(exp, runs),
+                     ablation_md)
     with open(path("report.md"), "w") as fh:
         fh.write(report)
     return {"files": files, "aggregate": agg, "runs": runs}
@@ -297,9 +355,8 @@ def tables(runs, exp, iterations) -> tuple[str, str, str, dict]:
     :func:`~pilco_agent.harness.metrics.aggregate` dict) from finished run records, exactly as
     :func:`write_outputs` writes them; no figures (tests recompute the committed tables)."""
     P = int(iterations)
-    pilco_labels = [a.label for a in exp.agents if is_pilco(a.kind)]
-    sb3_labels = [a.label for a in exp.agents if not is_pilco(a.kind)]
-    by_agent = {a.label: [r for r in runs if r["agent"] == a.label] for a in exp.agents}
+    pilco_labels, sb3_labels = _main_labels(exp)
+    by_agent = {a: [r for r in runs if r["agent"] == a] for a in pilco_labels + sb3_labels}
     t41 = _table_4_1(by_agent, pilco_labels, P)
     agg = aggregate(runs)
     t42 = _table_4_2(agg, exp, pilco_labels, sb3_labels, P)
@@ -311,6 +368,58 @@ def tables(runs, exp, iterations) -> tuple[str, str, str, dict]:
                      "it with the least interaction; picked on these seeds, which flatters "
                      "it):\n\n" + best)
     return t41, t42, ratio_md, agg
+
+
+def _main_labels(exp) -> tuple[list[str], list[str]]:
+    """``(PILCO labels, SB3 labels)`` of the agents that are not ablation variants."""
+    main = [a for a in exp.agents if a.variant_of is None]
+    return ([a.label for a in main if is_pilco(a.kind)],
+            [a.label for a in main if not is_pilco(a.kind)])
+
+
+def ablation_table(runs, exp) -> str:
+    """Markdown table of every ablation variant against its model on the seeds both have
+    (paired): success rate, Kaplan-Meier median interaction to the first success (learned
+    from; failures censored), final J, the paired difference of final J (variant - model)
+    with a bootstrap interval over seeds, and on how many seeds the variant's first success
+    came later (or never) / earlier than the model's. ``""`` without variants."""
+    variants = [a for a in exp.agents if a.variant_of is not None]
+    if not variants:
+        return ""
+    rows = ["| variant | of | paired seeds | success rate [95% CI] | KM median s to first "
+            "success [95% CI] (IQR) | J mean [95% CI] | the model's success rate / KM median "
+            "/ J mean on these seeds | J difference (variant - model) [95% CI] | first success "
+            "later or never / earlier / same |", "|---|---|---|---|---|---|---|---|---|"]
+    for v in variants:
+        mine = {r["seed"]: r for r in runs if r["agent"] == v.label}
+        theirs = {r["seed"]: r for r in runs if r["agent"] == v.variant_of}
+        seeds = sorted(set(mine) & set(theirs))
+        if not seeds:
+            rows.append(f"| {v.label} | {v.variant_of} | 0 | - | - | - | - | - | - |")
+            continue
+        agg = aggregate([mine[s] for s in seeds] + [theirs[s] for s in seeds])
+        a, b = agg[v.label], agg[v.variant_of]
+        diffs = []
+        later = earlier = same = 0
+        for s in seeds:
+            jv, jb = run_summary(mine[s])["final_J"], run_summary(theirs[s])["final_J"]
+            if jv is not None and jb is not None:
+                diffs.append(jv - jb)
+            tv, ov = time_to_success(mine[s])
+            tb, ob = time_to_success(theirs[s])
+            tv, tb = (tv if ov else math.inf), (tb if ob else math.inf)
+            later, earlier, same = (later + (tv > tb), earlier + (tv < tb), same + (tv == tb))
+        d_mean = float(np.mean(diffs)) if diffs else None
+        d_ci = bootstrap_ci((diffs,), np.mean, vectorized=True) if diffs else None
+        km_a = (a["time_to_first_success"] or {}).get("learned")
+        km_b = (b["time_to_first_success"] or {}).get("learned")
+        rows.append(
+            f"| {v.label} | {v.variant_of} | {len(seeds)} | "
+            f"{ci_cell(a['success_rate'], a['success_rate_ci'], none='not measured')} | "
+            f"{km_cell(km_a)} | {ci_cell(a['J']['mean'], a['J_mean_ci'])} | "
+            f"{fmt(b['success_rate'])} / {km_cell(km_b)} / {fmt(b['J']['mean'])} | "
+            f"{ci_cell(d_mean, d_ci, spec='+.2f')} | {later} / {earlier} / {same} |")
+    return "\n".join(rows)
 
 
 def _table_4_1(by_agent, labels, P) -> str:
@@ -467,7 +576,7 @@ def _missing_runs(exp, runs) -> dict:
     return missing
 
 
-def _report(t41, t42, ratio_md, files, exp, P, runs, missing=None) -> str:
+def _report(t41, t42, ratio_md, files, exp, P, runs, missing=None, ablation_md="") -> str:
     names = [os.path.basename(f) for f in files]
     seeds = exp.seeds
     lines = ["# Reproduction of the thesis' assessment (chapter 4)", ""]
@@ -517,6 +626,15 @@ def _report(t41, t42, ratio_md, files, exp, P, runs, missing=None) -> str:
         "evaluated at). At the fixed rates, a 95% percentile bootstrap interval of the ratio, "
         "the seeds of each agent resampled independently (∞: in some resamples the agent "
         "does not reach the rate):"), "", ratio_md, "",
+    ]
+    if ablation_md:
+        lines += [
+            "## Ablations", "",
+            ("Each variant is a model with one agent setting changed, run on the same seeds and "
+             "compared with the model seed by seed (only the seeds both finished); the same "
+             "evaluations as above. A first success 'later' includes a variant that never "
+             "succeeded where the model did."), "", ablation_md, ""]
+    lines += [
         "## Figures", "",
         "log det Σ is the sum of the log latent predictive variances at a point input (exact "
         "for GP and PBP, whose outputs are independent given a point input; an upper bound for "
