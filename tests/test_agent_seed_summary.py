@@ -70,3 +70,20 @@ def test_empty_record_file_is_refused(tmp_path):
     p.write_text("")
     with pytest.raises(ValueError, match="no records"):
         sas.load(str(p))
+
+
+
+#: (records, committed summary, censoring time): each summary's lines are what the script prints
+#: from its records, run from the repository root (the README's reference-system table quotes
+#: them)
+STUDIES = [("double_pendulum_s23.jsonl.gz", "double_pendulum_s23.txt", 60)]
+
+
+@pytest.mark.parametrize("records, summary, censor", STUDIES)
+def test_committed_study_summaries_are_recomputed(records, summary, censor, capsys,
+                                                  monkeypatch):
+    monkeypatch.chdir(ROOT)
+    assert sas.main([f"benchmarks/results/{records}", "--censor-before", str(censor)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    committed = (ROOT / "benchmarks" / "results" / summary).read_text().splitlines()
+    assert printed == [line for line in committed if not line.startswith("#")]
