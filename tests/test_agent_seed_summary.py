@@ -76,7 +76,8 @@ def test_empty_record_file_is_refused(tmp_path):
 #: (records, committed summary, censoring time): each summary's lines are what the script prints
 #: from its records, run from the repository root (the README's reference-system table quotes
 #: them)
-STUDIES = [("double_pendulum_s23.jsonl.gz", "double_pendulum_s23.txt", 60)]
+STUDIES = [("double_pendulum_s23.jsonl.gz", "double_pendulum_s23.txt", 60),
+           ("pendubot_s23.jsonl.gz", "pendubot_s23.txt", 120)]
 
 
 @pytest.mark.parametrize("records, summary, censor", STUDIES)
