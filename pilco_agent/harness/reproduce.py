@@ -278,7 +278,7 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
         files.append(p)
         return p
 
-    pilco_labels = _main_labels(exp)[0]
+    pilco_labels, sb3_labels = _main_labels(exp)
     by_agent = {a.label: [r for r in runs if r["agent"] == a.label] for a in exp.agents}
 
     # ---- the tables (written after the figures, as before)
@@ -329,8 +329,7 @@ def write_outputs(out_dir, runs, exp, iterations, progress=True) -> dict:
                          lambda p, d=d, m=m: plots.plot_cost_trajectories(
                              d["cost_initial"], d["cost_final"], p,
                              f"Initial and final predicted cost, {m}")))
-    curves = {a: learning_curve(rs) for a, rs in by_agent.items()
-              if rs and a in pilco_labels + _main_labels(exp)[1]}
+    curves = {a: learning_curve(by_agent[a]) for a in pilco_labels + sb3_labels if by_agent[a]}
     figs.append(("learning_curves.png", lambda p: plots.plot_learning_curves(
         curves, p, "Success rate and J against seconds of interaction")))
     for name, draw in _iter_bar(figs, "figures", progress):
